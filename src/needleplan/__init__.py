@@ -1,0 +1,25 @@
+"""needleplan: needle insertion simulation and planning in non-linear soft tissue.
+
+Units everywhere: millimetres (mm), newtons (N), megapascals (MPa = N/mm^2).
+"""
+
+from needleplan.errors import (
+    ConvergenceError,
+    ElementInversionError,
+    MeshError,
+    NeedleplanError,
+    SolverError,
+)
+from needleplan.mesh.tetmesh import TetMesh
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ConvergenceError",
+    "ElementInversionError",
+    "MeshError",
+    "NeedleplanError",
+    "SolverError",
+    "TetMesh",
+    "__version__",
+]
