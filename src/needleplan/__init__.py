@@ -10,6 +10,14 @@ from needleplan.errors import (
     NeedleplanError,
     SolverError,
 )
+from needleplan.fem import (
+    LinearElastic,
+    NeoHookean,
+    NewtonOptions,
+    NodalConstraints,
+    StaticResult,
+    solve_static,
+)
 from needleplan.mesh.tetmesh import TetMesh
 
 __version__ = "0.1.0"
@@ -20,6 +28,12 @@ __all__ = [
     "MeshError",
     "NeedleplanError",
     "SolverError",
+    "LinearElastic",
+    "NeoHookean",
+    "NewtonOptions",
+    "NodalConstraints",
+    "StaticResult",
     "TetMesh",
+    "solve_static",
     "__version__",
 ]

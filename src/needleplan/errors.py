@@ -1,4 +1,4 @@
-"""Exception hierarchy: every failure the library reports on purpose derives from NeedleplanError."""
+"""Exception hierarchy: every failure the library reports derives from NeedleplanError."""
 
 from __future__ import annotations
 

@@ -117,9 +117,7 @@ class TetMesh:
         degenerate = np.abs(vol) <= degenerate_tol * np.maximum(hmax, 1e-300 * scale) ** 3
         bad = np.flatnonzero(degenerate)
         if bad.size:
-            raise MeshError(
-                f"{bad.size} degenerate (zero-volume) elements: {_format_indices(bad)}"
-            )
+            raise MeshError(f"{bad.size} degenerate (zero-volume) elements: {_format_indices(bad)}")
         bad = np.flatnonzero(vol < 0)
         if bad.size:
             raise MeshError(

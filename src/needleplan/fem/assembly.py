@@ -1,0 +1,139 @@
+"""Vectorized assembly of P1-tet internal forces and consistent tangents into a fixed CSR pattern.
+
+Degrees of freedom are node-major: dof ``3 * i + c`` is component c (0=x, 1=y, 2=z) of node i.
+The sparsity pattern depends only on the connectivity, so it is built once and refilled; a change
+of reference coordinates (mesh adaptation) only recomputes the shape-function gradients.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from needleplan.errors import ElementInversionError, MeshError
+from needleplan.fem.materials import Material, jacobian
+
+Array = NDArray[np.float64]
+
+#: Reference gradients dN_a/dxi_k of the four P1 shape functions, (4, 3).
+_DN_DXI = np.array([[-1.0, -1.0, -1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+
+
+def shape_gradients(nodes: Array, tets: NDArray[np.int64]) -> tuple[Array, Array]:
+    """Reference shape-function gradients G (m, 4, 3) in 1/mm and volumes V (m,) in mm^3."""
+    X = nodes[tets]
+    Dm = (X[:, 1:, :] - X[:, :1, :]).swapaxes(1, 2)  # (m, 3, 3): columns are edge vectors
+    V = np.linalg.det(Dm) / 6.0
+    if np.any(V <= 0):
+        bad = np.flatnonzero(V <= 0)
+        raise MeshError(
+            f"{bad.size} reference elements with non-positive volume: {bad[:8].tolist()}"
+        )
+    G = np.einsum("ak,mkJ->maJ", _DN_DXI, np.linalg.inv(Dm))
+    return G, V
+
+
+class Assembler:
+    """Residual, tangent and energy of a tet mesh of one hyperelastic (or linear) material.
+
+    Parameters
+    ----------
+    nodes : array (n, 3)
+        Reference coordinates, mm.
+    tets : array of int (m, 4)
+        Positively oriented connectivity.
+    material : Material
+        Constitutive law; its parameters are scalars or (m,) arrays, MPa.
+    """
+
+    def __init__(self, nodes: Array, tets: NDArray[np.int64], material: Material) -> None:
+        self.tets = np.asarray(tets, dtype=np.int64)
+        self.n_nodes = int(np.asarray(nodes).shape[0])
+        self.n_dofs = 3 * self.n_nodes
+        self.material = material
+        self.lam, self.mu = material.parameters(self.tets.shape[0])
+        self.set_reference(nodes)
+        self._build_pattern()
+
+    # ------------------------------------------------------------------ set-up
+    def set_reference(self, nodes: Array) -> None:
+        """Set (or move) the reference coordinates (n, 3) mm; the pattern is unchanged."""
+        self.reference_nodes = np.array(nodes, dtype=np.float64)
+        self.G, self.V = shape_gradients(self.reference_nodes, self.tets)
+        # Size of the nodal forces that a unit strain produces: the round-off floor of residuals.
+        w = ((self.lam + 2 * self.mu) * self.V)[:, None, None] * np.abs(self.G)
+        per_dof = np.bincount(
+            self.tets.ravel(), weights=w.sum(axis=2).ravel(), minlength=self.n_nodes
+        )
+        self.force_scale = float(np.linalg.norm(per_dof)) * np.sqrt(3.0)
+
+    def _build_pattern(self) -> None:
+        m = self.tets.shape[0]
+        dofs = (3 * self.tets[:, :, None] + np.arange(3)).reshape(m, 12)
+        self.element_dofs = dofs
+        rows = np.repeat(dofs, 12, axis=1).ravel()
+        cols = np.tile(dofs, (1, 12)).ravel()
+        keys = rows * self.n_dofs + cols
+        unique, inverse = np.unique(keys, return_inverse=True)
+        self._coo_to_csr = inverse.reshape(-1)
+        self._nnz = unique.size
+        self._indices = (unique % self.n_dofs).astype(np.int32)
+        counts = np.bincount(unique // self.n_dofs, minlength=self.n_dofs)
+        self._indptr = np.zeros(self.n_dofs + 1, dtype=np.int32)
+        np.cumsum(counts, out=self._indptr[1:])
+
+    # ------------------------------------------------------------------ kinematics
+    def deformation_gradient(self, u: Array) -> Array:
+        """F (m, 3, 3) for nodal displacements u (n, 3) mm."""
+        ue = u.reshape(-1, 3)[self.tets]  # (m, 4, 3)
+        return np.eye(3) + np.einsum("mai,maJ->miJ", ue, self.G)
+
+    def jacobians(self, u: Array) -> Array:
+        """J = det F (m,) for displacements u (n, 3)."""
+        return jacobian(self.deformation_gradient(u))
+
+    # ------------------------------------------------------------------ global quantities
+    def internal_force(self, u: Array) -> Array:
+        """Internal nodal forces (3n,) N; raises ElementInversionError where J <= 0."""
+        F = self.deformation_gradient(u)
+        f, _ = self.material.element_kernels(F, self.G, self.lam, self.mu, want_tangent=False)
+        fe = (f * self.V[:, None, None]).reshape(-1, 12)
+        return np.bincount(self.element_dofs.ravel(), weights=fe.ravel(), minlength=self.n_dofs)
+
+    def force_and_tangent(self, u: Array) -> tuple[Array, sp.csr_matrix]:
+        """Internal forces (3n,) N and the consistent tangent (3n, 3n) N/mm in the fixed pattern."""
+        F = self.deformation_gradient(u)
+        f, K = self.material.element_kernels(F, self.G, self.lam, self.mu, want_tangent=True)
+        assert K is not None
+        fe = (f * self.V[:, None, None]).reshape(-1, 12)
+        force = np.bincount(self.element_dofs.ravel(), weights=fe.ravel(), minlength=self.n_dofs)
+        Ke = K.reshape(-1, 144) * self.V[:, None]
+        data = np.bincount(self._coo_to_csr, weights=Ke.ravel(), minlength=self._nnz)
+        matrix = sp.csr_matrix(
+            (data, self._indices, self._indptr), shape=(self.n_dofs, self.n_dofs), copy=False
+        )
+        return force, matrix
+
+    def strain_energy(self, u: Array) -> float:
+        """Total stored energy (mJ = N mm) for displacements u (n, 3)."""
+        F = self.deformation_gradient(u)
+        return float(np.dot(self.material.energy_density(F, self.lam, self.mu), self.V))
+
+    def cauchy_stress(self, u: Array) -> Array:
+        """Element Cauchy stress (m, 3, 3) MPa."""
+        return self.material.cauchy_stress(self.deformation_gradient(u), self.lam, self.mu)
+
+    def min_jacobian(self, u: Array) -> float:
+        """Smallest element J = det F for displacements u (n, 3)."""
+        return float(self.jacobians(u).min())
+
+    def check_admissible(self, u: Array) -> None:
+        """Raise ElementInversionError if any element has J <= 0."""
+        J = self.jacobians(u)
+        if np.any(J <= 0):
+            bad = np.flatnonzero(J <= 0)
+            raise ElementInversionError(
+                f"{bad.size} elements inverted (J <= 0), first: {bad[:8].tolist()}",
+                reason="inverted",
+            )

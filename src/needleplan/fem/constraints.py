@@ -1,0 +1,146 @@
+"""Prescribed displacement components in per-node frames, imposed by elimination.
+
+A constrained node i carries an orthonormal frame R_i (rows are the local axes in global
+coordinates) and a mask saying which local components are prescribed. Local displacement
+components are ``u_loc = R_i u``. The needle uses frames (v, n1, n2) with the two components
+normal to the needle axis prescribed and the axial one free (slipping) or all three (stuck).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import ArrayLike, NDArray
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True, eq=False)
+class NodalConstraints:
+    """Prescribed displacement components of some nodes.
+
+    Attributes
+    ----------
+    nodes : (k,) int
+        Constrained node indices, unique.
+    frames : (k, 3, 3) float
+        Orthonormal frame of each node; row j is local axis j in global coordinates.
+    prescribed : (k, 3) bool
+        Which local components are prescribed.
+    values : (k, 3) float
+        Prescribed local displacement components, mm (entries where ``prescribed`` is False are
+        ignored).
+    """
+
+    nodes: NDArray[np.int64]
+    frames: Array
+    prescribed: NDArray[np.bool_]
+    values: Array
+
+    def __post_init__(self) -> None:
+        nodes = np.asarray(self.nodes, dtype=np.int64).reshape(-1)
+        k = nodes.size
+        frames = np.broadcast_to(np.asarray(self.frames, dtype=np.float64), (k, 3, 3)).copy()
+        prescribed = np.broadcast_to(np.asarray(self.prescribed, dtype=bool), (k, 3)).copy()
+        values = np.broadcast_to(np.asarray(self.values, dtype=np.float64), (k, 3)).copy()
+        if np.unique(nodes).size != k:
+            raise ValueError("a node appears more than once in the constraints")
+        if not np.all(np.isfinite(values)):
+            raise ValueError("prescribed displacement values must be finite")
+        ortho = np.einsum("kij,klj->kil", frames, frames) - np.eye(3)
+        if k and np.abs(ortho).max() > 1e-8:
+            raise ValueError("constraint frames must be orthonormal")
+        for name, arr in (
+            ("nodes", nodes),
+            ("frames", frames),
+            ("prescribed", prescribed),
+            ("values", values),
+        ):
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def fixed(cls, nodes: ArrayLike, values: ArrayLike | None = None) -> NodalConstraints:
+        """All three global components prescribed; values (k, 3) mm (default zero)."""
+        idx = np.asarray(nodes, dtype=np.int64).reshape(-1)
+        vals = np.zeros((idx.size, 3)) if values is None else np.asarray(values, dtype=np.float64)
+        return cls(idx, np.eye(3), np.ones((idx.size, 3), dtype=bool), vals.reshape(idx.size, 3))
+
+    @classmethod
+    def components(
+        cls, nodes: ArrayLike, mask: ArrayLike, values: ArrayLike | None = None
+    ) -> NodalConstraints:
+        """Some global components prescribed (mask (k, 3) or (3,)), values (k, 3) mm."""
+        idx = np.asarray(nodes, dtype=np.int64).reshape(-1)
+        vals = np.zeros((idx.size, 3)) if values is None else values
+        return cls(idx, np.eye(3), mask, vals)
+
+    @classmethod
+    def empty(cls) -> NodalConstraints:
+        """No constraint at all."""
+        return cls(
+            np.zeros(0, dtype=np.int64),
+            np.zeros((0, 3, 3)),
+            np.zeros((0, 3), bool),
+            np.zeros((0, 3)),
+        )
+
+    @classmethod
+    def concatenate(cls, parts: Sequence[NodalConstraints]) -> NodalConstraints:
+        """Union of constraint sets on disjoint nodes."""
+        parts = [p for p in parts if p.nodes.size]
+        if not parts:
+            return cls.empty()
+        return cls(
+            np.concatenate([p.nodes for p in parts]),
+            np.concatenate([p.frames for p in parts]),
+            np.concatenate([p.prescribed for p in parts]),
+            np.concatenate([p.values for p in parts]),
+        )
+
+    @property
+    def rotated(self) -> bool:
+        """True if any frame differs from the global axes."""
+        return bool(self.nodes.size) and not np.allclose(self.frames, np.eye(3))
+
+    # ------------------------------------------------------------------ algebra
+    def transformation(self, n_nodes: int) -> sp.csr_matrix | None:
+        """Sparse T (3n, 3n) with u_global = T u_local; None when no frame is rotated."""
+        if not self.rotated:
+            return None
+        blocks = np.tile(np.eye(3), (n_nodes, 1, 1))
+        blocks[self.nodes] = self.frames.swapaxes(1, 2)  # columns are local axes
+        return _block_diag(blocks)
+
+    def prescribed_dofs(self) -> NDArray[np.int64]:
+        """Indices (p,) of prescribed local dofs, in the node-major numbering."""
+        dofs = 3 * self.nodes[:, None] + np.arange(3)
+        return dofs[self.prescribed]
+
+    def prescribed_values(self) -> Array:
+        """Prescribed local values (p,) mm, aligned with ``prescribed_dofs()``."""
+        return self.values[self.prescribed]
+
+    def to_local(self, vec: Array) -> Array:
+        """Node-major vector (3n,) in global components -> the same in local components."""
+        out = vec.reshape(-1, 3).copy()
+        out[self.nodes] = np.einsum("kij,kj->ki", self.frames, out[self.nodes])
+        return out.reshape(-1)
+
+    def to_global(self, vec: Array) -> Array:
+        """Node-major vector (3n,) in local components -> global components."""
+        out = vec.reshape(-1, 3).copy()
+        out[self.nodes] = np.einsum("kji,kj->ki", self.frames, out[self.nodes])
+        return out.reshape(-1)
+
+
+def _block_diag(blocks: Array) -> sp.csr_matrix:
+    """Block-diagonal CSR matrix from (n, 3, 3) blocks."""
+    n = blocks.shape[0]
+    indptr = np.arange(0, 9 * n + 1, 3, dtype=np.int32)
+    cols = (3 * np.arange(n)[:, None, None] + np.arange(3)[None, None, :]).repeat(3, axis=1)
+    return sp.csr_matrix((blocks.reshape(-1), cols.reshape(-1), indptr), shape=(3 * n, 3 * n))

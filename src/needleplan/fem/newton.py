@@ -1,0 +1,300 @@
+"""Static equilibrium by Newton-Raphson with load stepping, cut-back and a J > 0 line search.
+
+Solves ``f_int(u) = f_ext`` on the free dofs, with prescribed local displacement components
+(see :mod:`needleplan.fem.constraints`). The load parameter t in [0, 1] moves the prescribed
+values and the external forces linearly from their values at the start state to the requested
+ones; a failed increment is halved (cut-back) and retried from the last converged state.
+
+Convergence of an increment: ``||r_free|| <= rtol * max(||f_int||, ||f_ext||) + atol + r_eps``
+and ``||du|| <= dtol * ||u||`` (the increment test is skipped for linear materials), where
+``r_eps`` is the round-off level of the residual (1e3 machine epsilons of the forces a unit strain
+produces), so that stress-free states such as rigid motions converge.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from needleplan.errors import ConvergenceError, ElementInversionError, SolverError
+from needleplan.fem.assembly import Assembler
+from needleplan.fem.constraints import NodalConstraints
+from needleplan.fem.linsolve import factorize
+
+Array = NDArray[np.float64]
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class NewtonOptions:
+    """Settings of the equilibrium solver.
+
+    Attributes
+    ----------
+    rtol : relative residual tolerance (against the internal/external force norm).
+    dtol : relative increment tolerance (against the displacement norm).
+    atol : absolute residual floor, N.
+    max_iterations : Newton iterations per load increment before a cut-back.
+    max_cutbacks : halvings of the load increment before giving up.
+    line_search_steps : halvings allowed to keep J > 0 and reduce the residual.
+    linear_solver : name in :mod:`needleplan.fem.linsolve`.
+    """
+
+    rtol: float = 1e-10
+    dtol: float = 1e-6
+    atol: float = 1e-14
+    max_iterations: int = 25
+    max_cutbacks: int = 12
+    line_search_steps: int = 12
+    linear_solver: str = "scipy"
+
+    def __post_init__(self) -> None:
+        if not (self.rtol > 0 and self.dtol > 0 and self.atol >= 0):
+            raise ValueError("tolerances must be positive")
+        if self.max_iterations < 1 or self.max_cutbacks < 0 or self.line_search_steps < 0:
+            raise ValueError("iteration limits must be non-negative (max_iterations >= 1)")
+
+
+@dataclass
+class EquilibriumResult:
+    """A converged equilibrium state.
+
+    Attributes
+    ----------
+    displacement : (n, 3) mm
+    reaction : (n, 3) N, the force the constraints exert on the body; zero at free nodes and
+        in free local components.
+    internal_force : (n, 3) N
+    iterations : total Newton iterations (linear solves)
+    increments : converged load increments
+    cutbacks : load-increment halvings
+    residual_history : residual norm (N) at every iteration
+    """
+
+    displacement: Array
+    reaction: Array
+    internal_force: Array
+    iterations: int
+    increments: int
+    cutbacks: int
+    residual_history: list[float] = field(default_factory=list)
+    tangent: sp.csr_matrix | None = field(default=None, repr=False)
+
+
+class _Increment:
+    """One load increment: Newton iterations from a converged state to given targets."""
+
+    def __init__(
+        self,
+        assembler: Assembler,
+        constraints: NodalConstraints,
+        options: NewtonOptions,
+    ) -> None:
+        self.asm = assembler
+        self.c = constraints
+        self.opt = options
+        n_dofs = assembler.n_dofs
+        self.T = constraints.transformation(assembler.n_nodes)
+        self.pd = constraints.prescribed_dofs()
+        mask = np.ones(n_dofs, dtype=bool)
+        mask[self.pd] = False
+        self.free = np.flatnonzero(mask)
+        self.iterations = 0
+        self.history: list[float] = []
+        # Residuals below this are round-off (forces of strain ~1e-13 in double precision).
+        self.roundoff = 1e3 * np.finfo(float).eps * assembler.force_scale
+        self.size = float(np.ptp(assembler.reference_nodes, axis=0).max())
+
+    def local(self, vec: Array) -> Array:
+        return self.c.to_local(vec) if self.T is not None else vec
+
+    def glob(self, vec: Array) -> Array:
+        return self.c.to_global(vec) if self.T is not None else vec
+
+    def run(
+        self,
+        u: Array,
+        v_target: Array,
+        f_ext: Array,
+        cache: tuple[Array, sp.csr_matrix] | None,
+    ) -> tuple[Array, tuple[Array, sp.csr_matrix]]:
+        opt = self.opt
+        nonlinear = self.asm.material.nonlinear
+        u = u.copy()
+        if cache is None:
+            cache = self.asm.force_and_tangent(u)
+        dnorm = np.inf
+        r0 = None
+        for it in range(opt.max_iterations + 1):
+            f_int, K = cache
+            r_loc = self.local(f_int - f_ext)
+            r_f = r_loc[self.free]
+            rnorm = float(np.linalg.norm(r_f))
+            self.history.append(rnorm)
+            ref = max(float(np.linalg.norm(f_int)), float(np.linalg.norm(f_ext)))
+            tol = opt.rtol * ref + opt.atol + self.roundoff
+            gap = v_target - self.local(u)[self.pd]
+            closed = float(np.abs(gap).max(initial=0.0)) <= 1e-12 * (
+                1.0 + float(np.abs(v_target).max(initial=0.0))
+            )
+            if it > 0 and closed and rnorm <= tol:
+                if not nonlinear or dnorm <= opt.dtol * max(float(np.linalg.norm(u)), 1e-12):
+                    return u, cache
+            if not np.isfinite(rnorm) or (r0 is not None and rnorm > 1e10 * max(r0, ref)):
+                raise ConvergenceError(
+                    f"Newton diverged: residual {rnorm:.3e} N at iteration {it}",
+                    reason="diverged",
+                )
+            if it == opt.max_iterations:
+                raise ConvergenceError(
+                    f"Newton did not converge in {opt.max_iterations} iterations "
+                    f"(residual {rnorm:.3e} N, tolerance {tol:.3e} N)",
+                    reason="iteration_limit",
+                )
+            if closed and r0 is None:
+                r0 = rnorm
+            K_loc = (self.T.T @ K @ self.T).tocsr() if self.T is not None else K
+            K_f = K_loc[self.free]
+            rhs = -r_f
+            if self.pd.size:
+                rhs = rhs - K_f[:, self.pd] @ gap
+            d_loc = np.zeros(self.asm.n_dofs)
+            if self.free.size:
+                solve = factorize(opt.linear_solver, K_f[:, self.free])
+                d_loc[self.free] = solve(rhs)
+            d_loc[self.pd] = gap
+            d = self.glob(d_loc)
+            self.iterations += 1
+            if float(np.abs(d).max(initial=0.0)) > 1e3 * self.size:
+                raise ConvergenceError(
+                    f"Newton diverged: an increment of {np.abs(d).max():.3e} mm is far larger "
+                    f"than the body ({self.size:.3e} mm)",
+                    reason="diverged",
+                )
+            u, cache, alpha = self._line_search(u, d, f_ext, rnorm if closed else None)
+            dnorm = alpha * float(np.linalg.norm(d))
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def _line_search(
+        self, u: Array, d: Array, f_ext: Array, rnorm: float | None
+    ) -> tuple[Array, tuple[Array, sp.csr_matrix], float]:
+        """Backtrack until every J > 0 and (when far from the solution) the residual falls."""
+        alpha = 1.0
+        best: tuple[float, Array, tuple[Array, sp.csr_matrix], float] | None = None
+        for _ in range(self.opt.line_search_steps + 1):
+            u_try = u + alpha * d
+            try:
+                cache = self.asm.force_and_tangent(u_try)
+            except ElementInversionError:
+                alpha *= 0.5
+                continue
+            if rnorm is None or rnorm <= 1e3 * (self.opt.atol + self.roundoff):
+                return u_try, cache, alpha
+            r_try = float(np.linalg.norm(self.local(cache[0] - f_ext)[self.free]))
+            if r_try <= (1 - 1e-4 * alpha) * rnorm:
+                return u_try, cache, alpha
+            if best is None or r_try < best[0]:
+                best = (r_try, u_try, cache, alpha)
+            if best is not None and alpha < 0.1:
+                break
+            alpha *= 0.5
+        if best is not None:
+            return best[1], best[2], best[3]
+        raise ElementInversionError(
+            "every step length along the Newton direction inverts an element (J <= 0)",
+            reason="inverted",
+        )
+
+
+def solve_equilibrium(
+    assembler: Assembler,
+    constraints: NodalConstraints,
+    forces: Array | None = None,
+    *,
+    u_start: Array | None = None,
+    f_start: Array | None = None,
+    options: NewtonOptions | None = None,
+    initial_increment: float = 1.0,
+) -> EquilibriumResult:
+    """Equilibrium under prescribed components and dead loads, stepping the load as needed.
+
+    Parameters
+    ----------
+    assembler : Assembler
+    constraints : NodalConstraints
+        Prescribed local components; their values are reached at the end of the solve.
+    forces : (n, 3) N, optional
+        External nodal forces (dead loads) at the end of the solve.
+    u_start : (n, 3) mm, optional
+        Converged start state (default: undeformed).
+    f_start : (n, 3) N, optional
+        External forces at the start state (default: zero).
+    options : NewtonOptions, optional
+    initial_increment : float
+        First load increment as a fraction of the whole step.
+
+    Raises
+    ------
+    ConvergenceError, ElementInversionError
+        When even the smallest allowed increment fails; ``last_converged`` holds the
+        displacement (n, 3) of the last converged state and ``load_fraction`` how far it got.
+    """
+    opt = options or NewtonOptions()
+    n = assembler.n_nodes
+    u = np.zeros(3 * n) if u_start is None else np.array(u_start, dtype=np.float64).reshape(-1)
+    f_end = np.zeros(3 * n) if forces is None else np.asarray(forces, dtype=np.float64).reshape(-1)
+    f0 = np.zeros(3 * n) if f_start is None else np.asarray(f_start, dtype=np.float64).reshape(-1)
+    if u.size != 3 * n or f_end.size != 3 * n or f0.size != 3 * n:
+        raise ValueError(f"displacements and forces must have shape ({n}, 3)")
+    if not (np.all(np.isfinite(f_end)) and np.all(np.isfinite(u))):
+        raise ValueError("forces and start displacements must be finite")
+    if constraints.nodes.size and (constraints.nodes.min() < 0 or constraints.nodes.max() >= n):
+        raise ValueError(f"constrained node indices must lie in 0..{n - 1}")
+    inc = _Increment(assembler, constraints, opt)
+    v_end = constraints.prescribed_values()
+    v0 = inc.local(u)[inc.pd]
+    t, dt = 0.0, min(max(initial_increment, 1e-6), 1.0)
+    cutbacks = increments = 0
+    cache = None
+    while t < 1.0:
+        t_new = min(1.0, t + dt)
+        if 1.0 - t_new < 1e-12:
+            t_new = 1.0
+        try:
+            u, cache = inc.run(u, v0 + t_new * (v_end - v0), f0 + t_new * (f_end - f0), cache)
+        except SolverError as exc:
+            cutbacks += 1
+            if cutbacks > opt.max_cutbacks:
+                kind = ElementInversionError if exc.reason == "inverted" else ConvergenceError
+                raise kind(
+                    f"equilibrium failed at load fraction {t:.4f} after {cutbacks - 1} "
+                    f"cut-backs: {exc}",
+                    reason=exc.reason,
+                    last_converged=u.reshape(-1, 3).copy(),
+                    load_fraction=t,
+                ) from exc
+            log.debug("cut-back at t=%.4f: %s", t, exc)
+            dt *= 0.5
+            cache = None
+            continue
+        t = t_new
+        increments += 1
+        dt = min(2 * dt, 1.0)
+    f_int, K = cache if cache is not None else assembler.force_and_tangent(u)
+    r_loc = inc.local(f_int - f_end)
+    react_loc = np.zeros_like(r_loc)
+    react_loc[inc.pd] = r_loc[inc.pd]
+    return EquilibriumResult(
+        displacement=u.reshape(-1, 3),
+        reaction=inc.glob(react_loc).reshape(-1, 3),
+        internal_force=f_int.reshape(-1, 3),
+        iterations=inc.iterations,
+        increments=increments,
+        cutbacks=cutbacks,
+        residual_history=inc.history,
+        tangent=K,
+    )

@@ -1,0 +1,280 @@
+"""Point location in a tet mesh: which element holds a point, and its barycentric coordinates.
+
+Units: coordinates in mm; barycentric coordinates are dimensionless and sum to 1.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+from needleplan.errors import NeedleplanError
+from needleplan.mesh.tetmesh import _format_indices
+
+
+class PointOutsideMeshError(NeedleplanError, ValueError):
+    """Points passed to :meth:`PointLocator.locate` with ``strict=True`` lie outside the mesh.
+
+    Attributes
+    ----------
+    indices : numpy.ndarray of int
+        Indices (into the query points) of the points outside.
+    """
+
+    def __init__(self, message: str, indices: NDArray[np.int64]) -> None:
+        super().__init__(message)
+        self.indices = indices
+
+
+def _as_points(points: ArrayLike) -> NDArray[np.float64]:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim == 1 and p.shape[0] == 3:
+        p = p[None, :]
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points must have shape (p, 3), got {p.shape}")
+    return p
+
+
+def _barycentric_from_inverse(
+    inv: NDArray[np.float64], origin: NDArray[np.float64], points: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Barycentrics (..., 4) of points (..., 3) given inverse edge matrices (..., 3, 3)."""
+    lam = np.einsum("...ij,...j->...i", inv, points - origin)
+    return np.concatenate([1.0 - lam.sum(axis=-1, keepdims=True), lam], axis=-1)
+
+
+def _inverse_edge_matrices(
+    nodes: NDArray[np.float64], tets: NDArray[np.int64]
+) -> NDArray[np.float64]:
+    """Inverses (m, 3, 3) of the edge matrices [x1 - x0, x2 - x0, x3 - x0] (as columns)."""
+    x = nodes[tets]
+    d = np.transpose(x[:, 1:, :] - x[:, :1, :], (0, 2, 1))
+    try:
+        return np.linalg.inv(d)
+    except np.linalg.LinAlgError as exc:
+        raise ValueError("a tet is degenerate (singular edge matrix)") from exc
+
+
+def barycentric_coordinates(
+    nodes: ArrayLike, tets: ArrayLike, elements: ArrayLike, points: ArrayLike
+) -> NDArray[np.float64]:
+    """Compute barycentric coordinates of points with respect to given elements.
+
+    Parameters
+    ----------
+    nodes : array_like, shape (n, 3)
+        Node coordinates, mm.
+    tets : array_like of int, shape (m, 4)
+        Element connectivity.
+    elements : array_like of int, shape (p,)
+        Element of each point (all in 0..m-1).
+    points : array_like, shape (p, 3)
+        Point coordinates, mm.
+
+    Returns
+    -------
+    numpy.ndarray, shape (p, 4)
+        ``bary`` with ``points[i] = sum_j bary[i, j] * nodes[tets[elements[i], j]]`` and rows
+        summing to 1; all entries are >= 0 exactly when the point is in the element.
+
+    Raises
+    ------
+    ValueError
+        If an element index is out of range (for example -1 from an unlocated point), or an
+        element is degenerate.
+    """
+    nodes_a = np.asarray(nodes, dtype=np.float64)
+    tets_a = np.asarray(tets, dtype=np.int64)
+    el = np.asarray(elements, dtype=np.int64).reshape(-1)
+    p = _as_points(points)
+    if el.shape[0] != p.shape[0]:
+        raise ValueError(f"got {el.shape[0]} elements for {p.shape[0]} points")
+    bad = np.flatnonzero((el < 0) | (el >= tets_a.shape[0]))
+    if bad.size:
+        raise ValueError(
+            f"element indices outside 0..{tets_a.shape[0] - 1} for points {_format_indices(bad)}"
+        )
+    t = tets_a[el]
+    inv = _inverse_edge_matrices(nodes_a, t)
+    return _barycentric_from_inverse(inv, nodes_a[t[:, 0]], p)
+
+
+def interpolate(
+    values: ArrayLike, tets: ArrayLike, elements: ArrayLike, bary: ArrayLike
+) -> NDArray[np.float64]:
+    """Interpolate nodal values linearly at located points.
+
+    Parameters
+    ----------
+    values : array_like, shape (n,) or (n, k)
+        Values at the nodes (for example displacements, mm).
+    tets : array_like of int, shape (m, 4)
+        Element connectivity.
+    elements : array_like of int, shape (p,)
+        Element of each point; -1 (point outside the mesh) gives NaN.
+    bary : array_like, shape (p, 4)
+        Barycentric coordinates of each point in its element.
+
+    Returns
+    -------
+    numpy.ndarray, shape (p,) or (p, k)
+        ``sum_j bary[i, j] * values[tets[elements[i], j]]``, matching the trailing shape of
+        ``values``; NaN rows for elements -1.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    tets_a = np.asarray(tets, dtype=np.int64)
+    el = np.asarray(elements, dtype=np.int64).reshape(-1)
+    b = np.asarray(bary, dtype=np.float64).reshape(-1, 4)
+    if b.shape[0] != el.shape[0]:
+        raise ValueError(f"got {b.shape[0]} barycentric rows for {el.shape[0]} elements")
+    inside = el >= 0
+    if np.any(el >= tets_a.shape[0]):
+        raise ValueError(f"element indices must be below {tets_a.shape[0]} (or -1)")
+    flat = v.reshape(v.shape[0], -1)
+    out = np.full((el.shape[0], flat.shape[1]), np.nan)
+    t = tets_a[el[inside]]
+    out[inside] = np.einsum("pj,pjk->pk", b[inside], flat[t])
+    return out.reshape((el.shape[0],) + v.shape[1:])
+
+
+class PointLocator:
+    """Locate points in a tet mesh with a k-d tree of element centroids.
+
+    Parameters
+    ----------
+    mesh : TetMesh-like or array_like
+        An object with ``nodes`` (n, 3) mm and ``tets`` (m, 4) attributes, or the nodes array
+        itself when ``tets`` is given.
+    tets : array_like of int, shape (m, 4), optional
+        Connectivity, when ``mesh`` is a nodes array.
+    k : int
+        Number of nearest centroids tried first (doubled for unresolved points, as far as a
+        point can still be inside an element not yet tried).
+
+    Notes
+    -----
+    A point can only lie in an element whose centroid is within the element's largest
+    centroid-to-vertex distance; the search widens only while the k-th nearest centroid is
+    closer than the largest such distance in the mesh, so a point outside is settled quickly.
+    Memory: one 3 x 3 inverse per element (72 bytes) plus the tree.
+    """
+
+    def __init__(self, mesh: Any, tets: ArrayLike | None = None, *, k: int = 8) -> None:
+        if tets is None:
+            nodes_a = np.asarray(mesh.nodes, dtype=np.float64)
+            tets_a = np.asarray(mesh.tets, dtype=np.int64)
+        else:
+            nodes_a = np.asarray(mesh, dtype=np.float64)
+            tets_a = np.asarray(tets, dtype=np.int64)
+        if nodes_a.ndim != 2 or nodes_a.shape[1] != 3:
+            raise ValueError(f"nodes must have shape (n, 3), got {nodes_a.shape}")
+        if tets_a.ndim != 2 or tets_a.shape[1] != 4 or tets_a.shape[0] == 0:
+            raise ValueError(f"tets must have shape (m, 4) with m > 0, got {tets_a.shape}")
+        self.nodes = nodes_a
+        self.tets = tets_a
+        self.k = max(1, int(k))
+        x = nodes_a[tets_a]
+        self._centroids = x.mean(axis=1)
+        self._reach = float(np.sqrt(((x - self._centroids[:, None, :]) ** 2).sum(axis=2)).max())
+        self._inv = _inverse_edge_matrices(nodes_a, tets_a)
+        self._origin = x[:, 0, :]
+        self._tree = cKDTree(self._centroids)
+
+    @property
+    def n_elements(self) -> int:
+        """Number of elements m."""
+        return int(self.tets.shape[0])
+
+    def locate_nearest(
+        self, points: ArrayLike, tol: float = 1e-9
+    ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.bool_]]:
+        """Locate points, returning the best candidate element even for points outside.
+
+        Parameters
+        ----------
+        points : array_like, shape (p, 3)
+            Query points, mm.
+        tol : float
+            A point is inside an element when all its barycentric coordinates are >= -tol.
+
+        Returns
+        -------
+        elements : numpy.ndarray of int, shape (p,)
+            The containing element (the first found, by centroid distance), or for a point
+            outside the mesh the candidate whose smallest barycentric coordinate is largest.
+        bary : numpy.ndarray, shape (p, 4)
+            Barycentric coordinates of each point in that element.
+        inside : numpy.ndarray of bool, shape (p,)
+            Whether the point is in the mesh (within ``tol``).
+        """
+        p = _as_points(points)
+        n_p = p.shape[0]
+        m = self.n_elements
+        elements = np.zeros(n_p, dtype=np.int64)
+        bary = np.zeros((n_p, 4))
+        inside = np.zeros(n_p, dtype=bool)
+        best = np.full(n_p, -np.inf)
+        todo = np.arange(n_p)
+        k = min(self.k, m)
+        while todo.size:
+            dist, cand = self._tree.query(p[todo], k=k)
+            dist = dist.reshape(todo.size, k)
+            cand = cand.reshape(todo.size, k)
+            lam = _barycentric_from_inverse(
+                self._inv[cand], self._origin[cand], p[todo][:, None, :]
+            )  # (t, k, 4)
+            worst = lam.min(axis=2)  # (t, k)
+            ok = worst >= -tol
+            found = ok.any(axis=1)
+            j = np.where(found, np.argmax(ok, axis=1), np.argmax(worst, axis=1))
+            rows = np.arange(todo.size)
+            score = worst[rows, j]
+            better = found | (score > best[todo])
+            upd = todo[better]
+            elements[upd] = cand[rows, j][better]
+            bary[upd] = lam[rows, j][better]
+            best[upd] = score[better]
+            inside[todo[found]] = True
+            # Widen only where an untried element could still contain the point.
+            more = ~found & (dist[:, -1] <= self._reach) & (k < m)
+            todo = todo[more]
+            k = min(2 * k, m)
+        return elements, bary, inside
+
+    def locate(
+        self, points: ArrayLike, *, tol: float = 1e-9, strict: bool = False
+    ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        """Find the element containing each point and the point's barycentric coordinates.
+
+        Parameters
+        ----------
+        points : array_like, shape (p, 3)
+            Query points, mm.
+        tol : float
+            Tolerance on barycentric coordinates (points within it of a face count as inside).
+        strict : bool
+            Raise :class:`PointOutsideMeshError` if any point is outside the mesh.
+
+        Returns
+        -------
+        elements : numpy.ndarray of int, shape (p,)
+            Containing element of each point, -1 for points outside the mesh.
+        bary : numpy.ndarray, shape (p, 4)
+            Barycentric coordinates in the containing element; for points outside, those in the
+            closest candidate element (some negative).
+        """
+        p = _as_points(points)
+        elements, bary, inside = self.locate_nearest(p, tol)
+        if not inside.all():
+            out = np.flatnonzero(~inside)
+            if strict:
+                raise PointOutsideMeshError(
+                    f"{out.size} points are outside the mesh: indices {_format_indices(out)}; "
+                    f"first at {p[out[0]].tolist()} mm",
+                    out,
+                )
+            elements = np.where(inside, elements, -1)
+        return elements, bary

@@ -1,0 +1,191 @@
+"""Newton-Raphson behaviour: quadratic convergence, cut-back, clear failures, mesh convergence."""
+
+import numpy as np
+import pytest
+
+import needleplan as npl
+from conftest import box_mesh
+from needleplan.errors import ConvergenceError, ElementInversionError, SolverError
+from needleplan.fem import (
+    Assembler,
+    NeoHookean,
+    NewtonOptions,
+    NodalConstraints,
+    factorize,
+    register_linear_solver,
+    solve_equilibrium,
+)
+
+LAM, MU = 0.98, 0.0201
+L = 10.0
+
+
+def sheared_block(shape=(2, 2, 4), shear=3.0, size=(L, L, 2 * L)):
+    mesh = box_mesh(shape, size)
+    bottom, top = mesh.node_sets["zmin"], mesh.node_sets["zmax"]
+    nodes = np.concatenate([bottom, top])
+    vals = np.zeros((nodes.size, 3))
+    vals[bottom.size :] = [shear, 0.0, -0.1 * shear]
+    return mesh, nodes, vals
+
+
+def test_quadratic_convergence_near_the_solution():
+    mesh, nodes, vals = sheared_block(shear=6.0)
+    asm = Assembler(mesh.nodes, mesh.tets, NeoHookean(lam=LAM, mu=MU))
+    opt = NewtonOptions(rtol=1e-14, dtol=1e-14, atol=0.0)
+    res = solve_equilibrium(asm, NodalConstraints.fixed(nodes, vals), options=opt)
+    r = np.array(res.residual_history[1:])  # after the predictor
+    r = r[r > 1e-11 * r[0]]
+    assert r.size >= 3
+    # asymptotic rate: log r_{k+1} / log r_k -> 2 in the scaled residual
+    scaled = r / r[0]
+    rates = np.log(scaled[2:]) / np.log(scaled[1:-1])
+    assert rates[-1] > 1.7
+
+
+def test_cutback_recovers_from_a_large_step():
+    mesh, nodes, vals = sheared_block(shear=14.0)
+    asm = Assembler(mesh.nodes, mesh.tets, NeoHookean(lam=LAM, mu=MU))
+    opt = NewtonOptions(max_iterations=4)
+    res = solve_equilibrium(asm, NodalConstraints.fixed(nodes, vals), options=opt)
+    assert res.cutbacks >= 1 and res.increments >= 2
+    # the same state as a run with many small increments
+    fine = solve_equilibrium(asm, NodalConstraints.fixed(nodes, vals), initial_increment=0.05)
+    np.testing.assert_allclose(res.displacement, fine.displacement, atol=1e-7)
+
+
+def test_iteration_limit_is_reported_with_last_converged_state():
+    mesh, nodes, vals = sheared_block(shear=14.0)
+    asm = Assembler(mesh.nodes, mesh.tets, NeoHookean(lam=LAM, mu=MU))
+    opt = NewtonOptions(max_iterations=1, max_cutbacks=2)
+    with pytest.raises(ConvergenceError) as info:
+        solve_equilibrium(asm, NodalConstraints.fixed(nodes, vals), options=opt)
+    err = info.value
+    assert err.reason == "iteration_limit"
+    assert "did not converge" in str(err)
+    assert err.last_converged.shape == (mesh.n_nodes, 3)
+    assert 0.0 <= err.load_fraction < 1.0
+
+
+def test_forced_inversion_is_detected_not_silent():
+    mesh = box_mesh((2, 2, 2), (L, L, L))
+    b = mesh.boundary_nodes()
+    centre = np.setdiff1d(np.arange(mesh.n_nodes), b)
+    assert centre.size == 1
+    # Pull the only interior node through the far face: no admissible state exists.
+    nodes = np.concatenate([b, centre])
+    vals = np.zeros((nodes.size, 3))
+    vals[-1] = [0.0, 0.0, 1.2 * L]
+    with pytest.raises(ElementInversionError) as info:
+        npl.solve_static(
+            mesh, NeoHookean(lam=LAM, mu=MU), nodes, vals, options=NewtonOptions(max_cutbacks=3)
+        )
+    assert info.value.reason == "inverted"
+    assert "J <= 0" in str(info.value)
+
+
+def test_rigid_body_mode_gives_a_clear_error():
+    mesh = box_mesh((1, 1, 1), (L, L, L))
+    forces = np.zeros((mesh.n_nodes, 3))
+    forces[0, 0] = 1.0
+    with pytest.raises(SolverError, match="rigid"):
+        npl.solve_static(
+            mesh,
+            NeoHookean(lam=LAM, mu=MU),
+            [],
+            np.zeros((0, 3)),
+            forces,
+            options=NewtonOptions(max_cutbacks=0),
+        )
+
+
+def _energies(material, levels=(2, 4, 8), amplitude=0.05):
+    """Strain energy on refined unit cubes under smooth quadratic boundary data."""
+    out = []
+    for n in levels:
+        mesh = box_mesh((n, n, n), (1.0, 1.0, 1.0))
+        b = mesh.boundary_nodes()
+        x, y, z = mesh.nodes.T
+        u = amplitude * np.column_stack([3 * x**2 - 3 * y**2, -6 * x * y, np.zeros_like(z)])
+        asm = Assembler(mesh.nodes, mesh.tets, material)
+        res = solve_equilibrium(asm, NodalConstraints.fixed(b, u[b]))
+        out.append((asm.strain_energy(res.displacement.reshape(-1)), mesh, res.displacement, u))
+    return out
+
+
+def test_linear_manufactured_solution_converges_at_second_order_in_energy():
+    """u = grad(x^3 - 3 x y^2) solves Navier's equations with no body force."""
+    runs = _energies(npl.LinearElastic(lam=0.05, mu=0.02), amplitude=0.01)
+    e = np.array([r[0] for r in runs])
+    rate = np.log2((e[0] - e[1]) / (e[1] - e[2]))
+    assert rate == pytest.approx(2.0, abs=0.1)
+    # the exact energy is the limit: the discrete energies approach it from above
+    mu = 0.02
+    # grad u = 0.01 * [[6x, -6y, 0], [-6y, -6x, 0], [0, 0, 0]]: trace 0, eps:eps = 72e-4 (x^2+y^2)
+    exact = mu * 72e-4 * (2.0 / 3.0)
+    assert np.all(e > exact) and e[2] - exact < 0.3 * (e[0] - exact)
+
+
+def test_neo_hookean_refinement_converges_at_second_order_in_energy():
+    runs = _energies(NeoHookean(lam=0.05, mu=0.02))
+    e = np.array([r[0] for r in runs])
+    rate = np.log2((e[0] - e[1]) / (e[1] - e[2]))
+    assert 1.7 < rate < 2.3
+
+
+def test_linear_material_converges_in_one_iteration():
+    mesh, nodes, vals = sheared_block(shear=1.0)
+    asm = Assembler(mesh.nodes, mesh.tets, npl.LinearElastic(lam=LAM, mu=MU))
+    res = solve_equilibrium(asm, NodalConstraints.fixed(nodes, vals))
+    assert res.iterations == 1
+
+
+def test_linear_solver_registry(rng):
+    A = rng.standard_normal((30, 30))
+    A = A @ A.T + 30 * np.eye(30)
+    import scipy.sparse as sp
+
+    b = rng.standard_normal(30)
+    x = factorize("scipy", sp.csr_matrix(A))(b)
+    np.testing.assert_allclose(A @ x, b, atol=1e-10)
+    with pytest.raises(ValueError, match="unknown linear solver"):
+        factorize("nope", sp.csr_matrix(A))
+    calls = []
+
+    def dense(matrix):
+        calls.append(matrix.shape)
+        inv = np.linalg.inv(matrix.toarray())
+        return lambda rhs: inv @ rhs
+
+    register_linear_solver("dense-test", dense)
+    mesh, nodes, vals = sheared_block(shear=1.0)
+    a = npl.solve_static(
+        mesh,
+        NeoHookean(lam=LAM, mu=MU),
+        nodes,
+        vals,
+        options=NewtonOptions(linear_solver="dense-test"),
+    )
+    b_ = npl.solve_static(mesh, NeoHookean(lam=LAM, mu=MU), nodes, vals)
+    assert calls
+    np.testing.assert_allclose(a.displacement, b_.displacement, atol=1e-9)
+
+
+def test_indefinite_matrix_falls_back_to_pivoting(rng):
+    import scipy.sparse as sp
+
+    A = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 2.0]])
+    b = np.array([1.0, 2.0, 3.0])
+    x = factorize("scipy", sp.csr_matrix(A))(b)
+    np.testing.assert_allclose(A @ x, b, atol=1e-12)
+
+
+def test_bad_inputs_are_rejected_clearly():
+    mesh = box_mesh((1, 1, 1), (L, L, L))
+    mat = NeoHookean(lam=LAM, mu=MU)
+    with pytest.raises(ValueError, match="dirichlet_values"):
+        npl.solve_static(mesh, mat, [0, 1], np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="dirichlet_nodes"):
+        npl.solve_static(mesh, mat, [99], np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="forces"):
+        npl.solve_static(mesh, mat, [0], np.zeros((1, 3)), np.zeros((2, 3)))
