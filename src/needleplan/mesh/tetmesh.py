@@ -191,7 +191,7 @@ class TetMesh:
         return np.unique(self.boundary_faces())
 
     def element_neighbours_of_nodes(self) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-        """Node-to-element incidence in CSR form: ``elements[offsets[i]:offsets[i+1]]`` touch node i."""
+        """Node-to-element incidence (CSR): ``elements[offsets[i]:offsets[i+1]]`` touch node i."""
         flat = self.tets.ravel()
         order = np.argsort(flat, kind="stable")
         elements = order // 4
@@ -214,7 +214,7 @@ class TetMesh:
             ) from None
 
     def nodes_on_plane(self, axis: int, value: float, tol: float = 1e-6) -> NDArray[np.int64]:
-        """Indices of nodes with coordinate ``axis`` (0=x, 1=y, 2=z) within ``tol`` mm of ``value``."""
+        """Nodes whose coordinate ``axis`` (0=x, 1=y, 2=z) is within ``tol`` mm of ``value``."""
         return np.flatnonzero(np.abs(self.nodes[:, axis] - value) <= tol)
 
     # ------------------------------------------------------------------ derived meshes
