@@ -87,7 +87,7 @@ class Assembler:
     def deformation_gradient(self, u: Array) -> Array:
         """F (m, 3, 3) for nodal displacements u (n, 3) mm."""
         ue = u.reshape(-1, 3)[self.tets]  # (m, 4, 3)
-        return np.eye(3) + np.einsum("mai,maJ->miJ", ue, self.G)
+        return np.eye(3) + np.matmul(ue.swapaxes(1, 2), self.G)
 
     def jacobians(self, u: Array) -> Array:
         """J = det F (m,) for displacements u (n, 3)."""

@@ -151,22 +151,17 @@ class NeoHookean(Material):
         ``F`` (m, 3, 3) deformation gradients, ``G`` (m, 4, 3) reference shape-function gradients
         (1/mm). Multiply by the reference volume to get N and N/mm.
         """
-        J = jacobian(F)
+        Finv, J = inverse_and_determinant(F)
         _check_positive(J)
-        H = np.linalg.inv(F).swapaxes(-1, -2)
-        s = np.einsum("miJ,maJ->mai", H, G)  # spatial gradients grad_x N_a
+        s = np.matmul(G, Finv)  # spatial gradients: s_ai = G_aJ Finv_Ji
         coef = lam * J * (J - 1)
-        # f_ai = P_iJ G_aJ = mu (F G^T)_ia + (coef - mu) s_ai
-        f = mu[:, None, None] * np.einsum("miJ,maJ->mai", F, G) + (coef - mu)[:, None, None] * s
+        # f_ai = P_iJ G_aJ = mu (G F^T)_ai + (coef - mu) s_ai
+        f = mu[:, None, None] * np.matmul(G, F.swapaxes(1, 2)) + (coef - mu)[:, None, None] * s
         if not want_tangent:
             return f, None
         c1 = mu - coef
         c2 = lam * J * (2 * J - 1)
-        gg = np.einsum("maJ,mbJ->mab", G, G)
-        K = np.einsum("mab,ik->maibk", mu[:, None, None] * gg, np.eye(3))
-        K += c1[:, None, None, None, None] * np.einsum("mak,mbi->maibk", s, s)
-        K += c2[:, None, None, None, None] * np.einsum("mai,mbk->maibk", s, s)
-        return f, K
+        return f, _isotropic_stiffness(G, s, mu, c1, c2)
 
 
 @dataclass(frozen=True, eq=False)
@@ -201,11 +196,38 @@ class LinearElastic(Material):
         f = np.einsum("mij,maj->mai", sigma, G)
         if not want_tangent:
             return f, None
-        gg = np.einsum("maJ,mbJ->mab", G, G)
-        K = np.einsum("mab,ik->maibk", mu[:, None, None] * gg, np.eye(3))
-        K += mu[:, None, None, None, None] * np.einsum("mak,mbi->maibk", G, G)
-        K += lam[:, None, None, None, None] * np.einsum("mai,mbk->maibk", G, G)
-        return f, K
+        return f, _isotropic_stiffness(G, G, mu, mu, lam)
+
+
+def _isotropic_stiffness(G: Array, s: Array, mu: Array, c1: Array, c2: Array) -> Array:
+    """K_aibk = mu (G_a . G_b) d_ik + c1 s_ak s_bi + c2 s_ai s_bk, shape (m, 4, 3, 4, 3).
+
+    ``G`` (m, 4, 3) reference and ``s`` (m, 4, 3) spatial shape-function gradients. Built in
+    the (m, a, b, i, k) layout from one outer product, then transposed once.
+    """
+    outer = s[:, :, None, :, None] * s[:, None, :, None, :]  # (m, a, b, i, k) = s_ai s_bk
+    K = c2[:, None, None, None, None] * outer
+    K += c1[:, None, None, None, None] * outer.swapaxes(3, 4)
+    gg = np.matmul(G, G.swapaxes(1, 2)) * mu[:, None, None]  # (m, a, b)
+    K[..., 0, 0] += gg
+    K[..., 1, 1] += gg
+    K[..., 2, 2] += gg
+    return np.ascontiguousarray(K.transpose(0, 1, 3, 2, 4))
+
+
+def inverse_and_determinant(F: Array) -> tuple[Array, Array]:
+    """Inverse (m, 3, 3) and determinant (m,) of 3 x 3 matrices by cofactors (vectorized)."""
+    a, b, c = F[:, 0, 0], F[:, 0, 1], F[:, 0, 2]
+    d, e, f = F[:, 1, 0], F[:, 1, 1], F[:, 1, 2]
+    g, h, i = F[:, 2, 0], F[:, 2, 1], F[:, 2, 2]
+    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * A + b * B + c * C
+    adj = np.empty_like(F)
+    adj[:, 0, 0], adj[:, 1, 0], adj[:, 2, 0] = A, B, C
+    adj[:, 0, 1], adj[:, 1, 1], adj[:, 2, 1] = c * h - b * i, a * i - c * g, b * g - a * h
+    adj[:, 0, 2], adj[:, 1, 2], adj[:, 2, 2] = b * f - c * e, c * d - a * f, a * e - b * d
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return adj / det[:, None, None], det
 
 
 # ---------------------------------------------------------------------------------------------

@@ -202,14 +202,27 @@ def from_meshio(
         raise MeshError(f"{source}: {exc}") from exc
 
 
+def _formats_from_path(path: Path) -> list[str]:
+    """Return meshio format names for a file name; Gmsh first for ``.msh`` (meshio: ANSYS)."""
+    from meshio import _helpers
+
+    try:
+        formats = list(_helpers._filetypes_from_path(path))
+    except meshio.ReadError as exc:
+        raise MeshError(
+            f"{path}: cannot tell the mesh format from the file name; pass file_format"
+        ) from exc
+    if "gmsh" in formats:
+        formats.remove("gmsh")
+        formats.insert(0, "gmsh")
+    return formats
+
+
 def _meshio_read(path: Path, file_format: str | None) -> meshio.Mesh:
     """Call meshio's readers directly (``meshio.read`` calls ``sys.exit`` on some failures)."""
     from meshio import _helpers
 
-    try:
-        formats = [file_format] if file_format else _helpers._filetypes_from_path(path)
-    except meshio.ReadError as exc:
-        raise MeshError(f"{path}: cannot tell the mesh format from the file name ({exc})") from exc
+    formats = [file_format] if file_format else _formats_from_path(path)
     problems = []
     for fmt in formats:
         reader = _helpers.reader_map.get(fmt)
@@ -263,16 +276,7 @@ def read_mesh(
 
 # ---------------------------------------------------------------------------------- writing
 def _deduce_format(path: Path, file_format: str | None) -> str:
-    if file_format:
-        return file_format
-    from meshio import _helpers
-
-    try:
-        return str(_helpers._filetypes_from_path(path)[0])
-    except meshio.ReadError as exc:
-        raise MeshError(
-            f"{path}: cannot tell the mesh format from the file name; pass file_format"
-        ) from exc
+    return file_format if file_format else _formats_from_path(path)[0]
 
 
 def _check_data(
@@ -386,6 +390,12 @@ def write_mesh(
         If the directory does not exist, the format is unknown, a field is invalid, or the
         writer fails; the message names the file, and no partial file is left behind (an
         existing file of that name is kept unchanged).
+
+    Notes
+    -----
+    The file is written into a hidden directory ``.<name>.*.tmp`` beside the target, then moved
+    into place with :func:`os.replace` (side files such as the XDMF ``.h5`` first, the main file
+    last). Only a killed process can leave that directory behind.
     """
     target = Path(path)
     parent = target.parent if str(target.parent) else Path(".")

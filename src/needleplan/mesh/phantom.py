@@ -104,10 +104,14 @@ def _bcc_box(
     n_corner = corners.shape[0]
     n_lattice = n_corner + centres.shape[0]
 
-    def corner_id(i: NDArray[np.int64], j: NDArray[np.int64], k: NDArray[np.int64]):
+    def corner_id(
+        i: NDArray[np.int64], j: NDArray[np.int64], k: NDArray[np.int64]
+    ) -> NDArray[np.int64]:
         return (i * (ny + 1) + j) * (nz + 1) + k
 
-    def cell_id(i: NDArray[np.int64], j: NDArray[np.int64], k: NDArray[np.int64]):
+    def cell_id(
+        i: NDArray[np.int64], j: NDArray[np.int64], k: NDArray[np.int64]
+    ) -> NDArray[np.int64]:
         return n_corner + (i * ny + j) * nz + k
 
     eye = np.eye(3, dtype=np.int64)
@@ -197,8 +201,7 @@ def _snap_to_ellipsoid(
     x = nodes.copy()
     rel = x - centre
     level = _ellipsoid_level(x, centre, semi)
-    with np.errstate(divide="ignore"):
-        scale = np.where(level > 0.0, 1.0 / np.sqrt(np.where(level > 0.0, level, 1.0)), 1.0)
+    scale = 1.0 / np.sqrt(np.where(level > 0.0, level, 1.0))
     target = centre + rel * scale[:, None]
     dist = np.linalg.norm(target - x, axis=1)
     cand = movable & (level > 0.0) & (dist <= max_move)
@@ -261,10 +264,13 @@ def box_with_ellipsoid(
         Ellipsoid semi-axes in mm; default (25, 22, 20), about 46 cm^3.
     element_size_mm : float
         Target cell size h in mm: ``n = max(1, round(L / h))`` cells per axis, of size L / n.
-        The default 13 mm gives 7 x 5 x 5 cells, **653 nodes and 2480 tets** (the paper's mesh
-        had 570 / 2801). About 2 mm gives ~100k nodes (see :func:`element_size_for_nodes`).
-        BCC tets have dihedral angles of 60 and 90 degrees in cubic cells; the default mesh
-        has a minimum dihedral angle of about 40 degrees before snapping.
+        The default 13 mm gives 7 x 5 x 5 cells (12.86 x 14 x 12 mm), **653 nodes and 2480
+        tets** (the paper's mesh had 570 / 2801); with snapping its minimum dihedral angle is
+        25.0 degrees and its minimum radius ratio 0.485 (40.6 degrees and 0.640 unsnapped), and
+        the prostate (region 1) volume is within 1.3 % of the ellipsoid's 46 077 mm^3.
+        2.03 mm gives 101 377 nodes and 553 904 tets in about 1 s (minimum dihedral 24.7
+        degrees); see :func:`element_size_for_nodes`. BCC tets in cubic cells have dihedral
+        angles of 60 and 90 degrees only.
     snap_interface : bool
         Snap lattice nodes within :data:`SNAP_FRACTION` of the smallest cell size of the
         ellipsoid radially onto it, where every incident element keeps a positive volume and a

@@ -20,7 +20,11 @@ if TYPE_CHECKING:
 
 # For each edge in TET_EDGES, the two local vertices NOT on it: the dihedral angle at the edge is
 # the angle between the faces opposite those two vertices.
-_OPPOSITE = np.array([[2, 3], [1, 3], [1, 2], [0, 3], [0, 2], [0, 1]], dtype=np.int64)
+_OPPOSITE = ((2, 3), (1, 3), (1, 2), (0, 3), (0, 2), (0, 1))
+
+# Computations use one contiguous (m,) array per vertex and coordinate ("structure of arrays"):
+# several times faster than (m, 4, 3) fancy indexing and np.cross for large meshes.
+_Vec = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]
 
 
 def _as_arrays(nodes: ArrayLike, tets: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
@@ -33,15 +37,40 @@ def _as_arrays(nodes: ArrayLike, tets: ArrayLike) -> tuple[NDArray[np.float64], 
     return nodes_a, tets_a
 
 
-def _outward_face_normals(x: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Outward area-weighted normals (m, 4, 3) of the faces opposite each vertex of x (m, 4, 3)."""
-    f = x[:, TET_FACES, :]  # (m, 4, 3 vertices, 3 coords)
-    n = np.cross(f[:, :, 1] - f[:, :, 0], f[:, :, 2] - f[:, :, 0])
-    d = x[:, 1:, :] - x[:, :1, :]
-    vol6 = np.einsum("ij,ij->i", d[:, 0], np.cross(d[:, 1], d[:, 2]))
+def _vertices(nodes: NDArray[np.float64], tets: NDArray[np.int64]) -> list[_Vec]:
+    """Coordinates of the 4 vertices of every tet, as 4 triples of (m,) arrays."""
+    coords = np.ascontiguousarray(nodes.T)
+    cols = np.ascontiguousarray(tets.T)
+    return [(coords[0][c], coords[1][c], coords[2][c]) for c in cols]
+
+
+def _sub(a: _Vec, b: _Vec) -> _Vec:
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def _cross(a: _Vec, b: _Vec) -> _Vec:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _dot(a: _Vec, b: _Vec) -> NDArray[np.float64]:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _norm(a: _Vec) -> NDArray[np.float64]:
+    return np.sqrt(_dot(a, a))
+
+
+def _outward_face_normals(p: list[_Vec]) -> list[_Vec]:
+    """Outward normals (length = twice the face area) of the faces opposite each vertex."""
+    d1, d2, d3 = _sub(p[1], p[0]), _sub(p[2], p[0]), _sub(p[3], p[0])
+    vol6 = _dot(d1, _cross(d2, d3))
     # TET_FACES point outward for positive tets; flip for negative ones (flat tets keep +1).
     sign = np.where(vol6 < 0.0, -1.0, 1.0)
-    return n * sign[:, None, None]
+    out = []
+    for a, b, c in TET_FACES:
+        n = _cross(_sub(p[b], p[a]), _sub(p[c], p[a]))
+        out.append((n[0] * sign, n[1] * sign, n[2] * sign))
+    return out
 
 
 def dihedral_angles(nodes: ArrayLike, tets: ArrayLike) -> NDArray[np.float64]:
@@ -62,13 +91,13 @@ def dihedral_angles(nodes: ArrayLike, tets: ArrayLike) -> NDArray[np.float64]:
         A regular tet has all six equal to arccos(1/3) = 70.5288 degrees.
     """
     nodes_a, tets_a = _as_arrays(nodes, tets)
-    normals = _outward_face_normals(nodes_a[tets_a])
-    a = normals[:, _OPPOSITE[:, 0], :]
-    b = normals[:, _OPPOSITE[:, 1], :]
-    cos_part = np.einsum("ijk,ijk->ij", a, b)
-    sin_part = np.linalg.norm(np.cross(a, b), axis=2)
-    # Interior angle = pi - angle between the outward normals (arctan2 is accurate near 0 and pi).
-    return np.degrees(np.pi - np.arctan2(sin_part, cos_part))
+    normals = _outward_face_normals(_vertices(nodes_a, tets_a))
+    out = np.empty((tets_a.shape[0], 6))
+    for e, (k, j) in enumerate(_OPPOSITE):
+        a, b = normals[k], normals[j]
+        # Interior angle = pi - angle between outward normals (arctan2: accurate near 0 and pi).
+        out[:, e] = np.pi - np.arctan2(_norm(_cross(a, b)), _dot(a, b))
+    return np.degrees(out, out=out)
 
 
 def min_dihedral_angle(nodes: ArrayLike, tets: ArrayLike) -> NDArray[np.float64]:
@@ -101,16 +130,15 @@ def radius_ratio(nodes: ArrayLike, tets: ArrayLike) -> NDArray[np.float64]:
     (A the total face area), so ``3 r / R = 108 V^2 / (A |N|)``: no division by the volume.
     """
     nodes_a, tets_a = _as_arrays(nodes, tets)
-    x = nodes_a[tets_a]
-    d = x[:, 1:, :] - x[:, :1, :]
-    d1, d2, d3 = d[:, 0], d[:, 1], d[:, 2]
-    c23, c31, c12 = np.cross(d2, d3), np.cross(d3, d1), np.cross(d1, d2)
-    vol = np.einsum("ij,ij->i", d1, c23) / 6.0
-    sq = (d**2).sum(axis=2)
-    num = sq[:, 0:1] * c23 + sq[:, 1:2] * c31 + sq[:, 2:3] * c12
-    area = 0.5 * np.linalg.norm(_outward_face_normals(x), axis=2).sum(axis=1)
-    denom = area * np.linalg.norm(num, axis=1)
-    out = np.zeros(x.shape[0])
+    p = _vertices(nodes_a, tets_a)
+    d1, d2, d3 = _sub(p[1], p[0]), _sub(p[2], p[0]), _sub(p[3], p[0])
+    c23, c31, c12 = _cross(d2, d3), _cross(d3, d1), _cross(d1, d2)
+    vol = _dot(d1, c23) / 6.0
+    s1, s2, s3 = _dot(d1, d1), _dot(d2, d2), _dot(d3, d3)
+    num = tuple(s1 * c23[i] + s2 * c31[i] + s3 * c12[i] for i in range(3))
+    area = 0.5 * sum(_norm(n) for n in _outward_face_normals(p))
+    denom = area * _norm(num)  # type: ignore[arg-type]
+    out = np.zeros(tets_a.shape[0])
     np.divide(108.0 * vol**2, denom, out=out, where=denom > 0.0)
     return np.minimum(out, 1.0)
 

@@ -1,0 +1,101 @@
+"""Point location: known barycentric positions are recovered; outside points are flagged."""
+
+import numpy as np
+import pytest
+
+from needleplan.mesh import (
+    PointLocator,
+    PointOutsideMeshError,
+    barycentric_coordinates,
+    box_with_ellipsoid,
+    interpolate,
+)
+
+
+@pytest.fixture(scope="module")
+def phantom():
+    return box_with_ellipsoid()
+
+
+@pytest.fixture(scope="module")
+def locator(phantom):
+    return PointLocator(phantom)
+
+
+def _known_points(mesh, n, seed):
+    rng = np.random.default_rng(seed)
+    elements = rng.integers(0, mesh.n_elements, n)
+    bary = 0.8 * rng.dirichlet(np.ones(4), n) + 0.05  # strictly inside: every coordinate >= 0.05
+    points = np.einsum("pj,pjk->pk", bary, mesh.nodes[mesh.tets[elements]])
+    return elements, bary, points
+
+
+def test_recovers_element_and_barycentrics(phantom, locator):
+    elements, bary, points = _known_points(phantom, 500, seed=1)
+    found, b = locator.locate(points, strict=True)
+    np.testing.assert_array_equal(found, elements)
+    np.testing.assert_allclose(b, bary, rtol=0, atol=1e-10)
+
+
+def test_fine_mesh_and_array_constructor():
+    mesh = box_with_ellipsoid(element_size_mm=4.0)
+    elements, bary, points = _known_points(mesh, 2000, seed=2)
+    loc = PointLocator(mesh.nodes, mesh.tets, k=4)
+    found, b = loc.locate(points)
+    np.testing.assert_array_equal(found, elements)
+    np.testing.assert_allclose(b, bary, rtol=0, atol=1e-10)
+
+
+def test_any_point_of_the_box_is_found(phantom, locator):
+    rng = np.random.default_rng(3)
+    pts = rng.uniform([0, 0, 0], [90, 70, 60], (3000, 3))
+    pts = np.vstack([pts, phantom.nodes, [[0, 0, 0], [90, 70, 60], [45, 70, 30]]])
+    el, b = locator.locate(pts, strict=True)
+    assert np.all(el >= 0)
+    assert b.min() >= -1e-9
+    np.testing.assert_allclose(b.sum(axis=1), 1.0, rtol=0, atol=1e-12)
+    recon = np.einsum("pj,pjk->pk", b, phantom.nodes[phantom.tets[el]])
+    np.testing.assert_allclose(recon, pts, rtol=0, atol=1e-10)
+
+
+def test_outside_points(phantom, locator):
+    outside = np.array([[45.0, 70.5, 30.0], [-1.0, 10.0, 10.0], [500.0, 500.0, 500.0]])
+    inside = np.array([[45.0, 35.0, 30.0]])
+    el, b = locator.locate(np.vstack([outside, inside]))
+    np.testing.assert_array_equal(el[:3], -1)
+    assert el[3] >= 0
+    assert np.all(b[:3].min(axis=1) < 0)  # barycentrics of the closest candidate
+    np.testing.assert_allclose(b.sum(axis=1), 1.0, atol=1e-12)
+    # Just outside the front face: the closest candidate touches the front face.
+    best, bb, ins = locator.locate_nearest(outside[:1])
+    assert not ins[0] and best[0] >= 0
+    assert np.isin(phantom.tets[best[0]], phantom.node_set("front")).sum() >= 2
+    with pytest.raises(
+        PointOutsideMeshError, match=r"3 points are outside the mesh: indices 0, 1, 2"
+    ) as exc:
+        locator.locate(np.vstack([outside, inside]), strict=True)
+    np.testing.assert_array_equal(exc.value.indices, [0, 1, 2])
+
+
+def test_barycentric_and_interpolate_linear_field(phantom, locator):
+    rng = np.random.default_rng(4)
+    pts = rng.uniform([1, 1, 1], [89, 69, 59], (400, 3))
+    el, b = locator.locate(pts)
+    np.testing.assert_allclose(
+        barycentric_coordinates(phantom.nodes, phantom.tets, el, pts), b, atol=1e-12
+    )
+    # P1 interpolation of a linear field is exact.
+    a = np.array([[1.0, -2.0, 0.5], [0.3, 0.0, 4.0]])
+    field = phantom.nodes @ a.T + np.array([7.0, -1.0])  # (n, 2)
+    np.testing.assert_allclose(
+        interpolate(field, phantom.tets, el, b), pts @ a.T + [7.0, -1.0], atol=1e-9
+    )
+    scalar = interpolate(field[:, 0], phantom.tets, el, b)
+    assert scalar.shape == (400,)
+    # Element -1 interpolates to NaN; barycentric_coordinates refuses it.
+    el2 = el.copy()
+    el2[0] = -1
+    out = interpolate(field, phantom.tets, el2, b)
+    assert np.isnan(out[0]).all() and np.isfinite(out[1:]).all()
+    with pytest.raises(ValueError, match="points 0"):
+        barycentric_coordinates(phantom.nodes, phantom.tets, el2, pts)
