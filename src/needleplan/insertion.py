@@ -1,0 +1,442 @@
+"""Quasi-static insertion of a rigid needle into a tissue model, with stick-slip friction.
+
+``simulate_insertion(tissue, pose, law, targets, settings)`` is a pure function of its inputs:
+deterministic, quiet (logging only), picklable arguments and result, so that plans and
+uncertainty studies can run it as independent tasks.
+
+The loop, per needle step (tip depth d -> d + step):
+
+1. stuck nodes advance with the needle; the tip node (if any) follows the tip;
+2. if the tip carries no node, mesh adaptation relocates the nearest eligible node onto it;
+3. solve equilibrium (Newton) with the current stick-slip states, update the states from the
+   reactions and the relative slip, and re-solve until no state changes (bounded);
+4. record the needle force, the states and the target positions.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from needleplan.errors import NeedleplanError, SolverError
+from needleplan.fem.assembly import Assembler
+from needleplan.fem.constraints import NodalConstraints
+from needleplan.fem.materials import Material
+from needleplan.fem.newton import NewtonOptions, solve_equilibrium
+from needleplan.mesh.tetmesh import TetMesh
+from needleplan.needle.adapt import relocate_to_point
+from needleplan.needle.friction import NodeState, StickSlipLaw, friction_lengths, next_states
+from needleplan.needle.pose import NeedlePose, orthonormal_frame
+from needleplan.needle.targets import MaterialPoints
+
+Array = NDArray[np.float64]
+log = logging.getLogger(__name__)
+
+
+class InsertionError(NeedleplanError, RuntimeError):
+    """The insertion cannot start or continue (no surface node at the entry, bad targets, ...)."""
+
+
+@dataclass(frozen=True, eq=False)
+class Tissue:
+    """A tissue model: mesh, per-element material, supports.
+
+    Attributes
+    ----------
+    mesh : TetMesh, reference configuration (mm)
+    material : Material with scalar or per-element (m,) Lame parameters (MPa)
+    fixed_nodes : (k,) int, nodes held in all three directions
+    supports : NodalConstraints, optional further supports (rollers, partial faces)
+    """
+
+    mesh: TetMesh
+    material: Material
+    fixed_nodes: NDArray[np.int64]
+    supports: NodalConstraints | None = None
+
+    def __post_init__(self) -> None:
+        fixed = np.unique(np.asarray(self.fixed_nodes, dtype=np.int64).reshape(-1))
+        if fixed.size and (fixed[0] < 0 or fixed[-1] >= self.mesh.n_nodes):
+            raise ValueError(f"fixed_nodes must lie in 0..{self.mesh.n_nodes - 1}")
+        object.__setattr__(self, "fixed_nodes", fixed)
+        self.material.parameters(self.mesh.n_elements)  # checks per-element lengths
+
+    def support_constraints(self) -> NodalConstraints:
+        """All supports as one constraint set."""
+        parts = [NodalConstraints.fixed(self.fixed_nodes)]
+        if self.supports is not None:
+            parts.append(self.supports)
+        return NodalConstraints.concatenate(parts)
+
+    def held_nodes(self) -> NDArray[np.int64]:
+        """Nodes with at least one supported component."""
+        return self.support_constraints().nodes
+
+
+@dataclass(frozen=True)
+class InsertionSettings:
+    """Numerical settings of the insertion.
+
+    Attributes
+    ----------
+    step_mm : needle advance per quasi-static step, mm
+    newton : equilibrium solver options
+    max_state_iterations : solve / state-update passes per step before giving up on a fixed point
+    pickup_radius : search radius of mesh adaptation, in mean edge lengths
+    length_cap : cap of a node's share of needle length, in mean edge lengths
+    min_dihedral_deg : quality guard of mesh adaptation
+    keep_frames : keep every step's full state (for ParaView output)
+    """
+
+    step_mm: float = 1.0
+    newton: NewtonOptions = field(default_factory=lambda: NewtonOptions(rtol=1e-8, dtol=1e-5))
+    max_state_iterations: int = 12
+    pickup_radius: float = 0.75
+    length_cap: float = 1.0
+    min_dihedral_deg: float = 5.0
+    keep_frames: bool = False
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.step_mm) and self.step_mm > 0):
+            raise ValueError(f"step_mm must be > 0, got {self.step_mm!r}")
+        if self.max_state_iterations < 1:
+            raise ValueError("max_state_iterations must be >= 1")
+        if not (self.pickup_radius > 0 and self.length_cap > 0):
+            raise ValueError("pickup_radius and length_cap must be > 0")
+
+
+@dataclass
+class StepRecord:
+    """What happened in one needle step."""
+
+    depth_mm: float
+    axial_force_N: float
+    n_stuck: int
+    n_slipping: int
+    tip_node: int | None
+    newton_iterations: int
+    state_iterations: int
+    state_limit_hit: bool
+    relocated_node: int | None
+    targets: Array
+
+
+@dataclass
+class Frame:
+    """Full state after one step (kept when ``InsertionSettings.keep_frames``)."""
+
+    depth_mm: float
+    reference_nodes: Array
+    displacement: Array
+    node_state: NDArray[np.int64]
+    stress: Array
+    tip: Array
+
+
+@dataclass
+class InsertionResult:
+    """Outcome of one simulated insertion.
+
+    Attributes
+    ----------
+    pose : the needle pose
+    targets_initial, targets_final : (k, 3) mm
+    target_errors_mm : (k,) distance of each displaced target to the needle segment
+    error_mm : sum of ``target_errors_mm`` (the paper's error)
+    steps : per-step records
+    reference_nodes, displacement : (n, 3) mm, final state (reference after adaptation)
+    node_state : (n,) NodeState of every node at the end
+    puncture_depth_mm : tip depth at which the front surface was punctured (None if never)
+    frames : per-step states when requested
+    """
+
+    pose: NeedlePose
+    targets_initial: Array
+    targets_final: Array
+    target_errors_mm: Array
+    error_mm: float
+    steps: list[StepRecord]
+    reference_nodes: Array
+    displacement: Array
+    node_state: NDArray[np.int64]
+    puncture_depth_mm: float | None
+    frames: list[Frame] = field(default_factory=list)
+
+    @property
+    def max_force_N(self) -> float:
+        """Largest axial needle force over the insertion, N."""
+        return max((s.axial_force_N for s in self.steps), default=0.0)
+
+    @property
+    def newton_iterations(self) -> int:
+        """Total Newton iterations (linear solves)."""
+        return sum(s.newton_iterations for s in self.steps)
+
+
+def depth_schedule(depth_mm: float, step_mm: float) -> Array:
+    """Tip depths (s,) mm of the steps: multiples of ``step_mm`` ending exactly at the depth."""
+    n = max(1, int(np.ceil(depth_mm / step_mm - 1e-9)))
+    return np.linspace(depth_mm / n, depth_mm, n) if n > 1 else np.array([depth_mm])
+
+
+class _Insertion:
+    """Mutable state of one insertion run (internal)."""
+
+    def __init__(
+        self,
+        tissue: Tissue,
+        pose: NeedlePose,
+        law: StickSlipLaw,
+        targets: ArrayLike,
+        settings: InsertionSettings,
+    ) -> None:
+        self.tissue, self.pose, self.law, self.settings = tissue, pose, law, settings
+        mesh = tissue.mesh
+        self.tets = mesh.tets
+        self.X = mesh.nodes.copy()
+        self.n = mesh.n_nodes
+        self.u = np.zeros((self.n, 3))
+        self.f = np.zeros((self.n, 3))
+        self.asm = Assembler(self.X, self.tets, tissue.material)
+        self.R = orthonormal_frame(pose.direction)
+        self.p = pose.insertion_point
+        self.v = pose.direction
+        self.h = float(np.mean(mesh.edge_lengths()))
+        self.cap = settings.length_cap * self.h
+        self.state = np.zeros(self.n, dtype=np.int64)
+        self.axial = np.zeros(self.n)  # needle coordinate of STUCK/TIP nodes, mm
+        self.incidence = mesh.element_neighbours_of_nodes()
+        self.supports = tissue.support_constraints()
+        held = np.zeros(self.n, dtype=bool)
+        held[self.supports.nodes] = True
+        self.held = held
+        boundary = np.zeros(self.n, dtype=bool)
+        boundary[mesh.boundary_nodes()] = True
+        self.boundary = boundary
+        self.targets = MaterialPoints(targets)
+        self.targets.locate(self.X, self.tets)
+        self.punctured = False
+        self.puncture_depth: float | None = None
+
+    # ------------------------------------------------------------------ helpers
+    def needle_nodes(self) -> NDArray[np.int64]:
+        return np.flatnonzero(self.state != NodeState.FREE)
+
+    def tip_node(self) -> int | None:
+        idx = np.flatnonzero(self.state == NodeState.TIP)
+        return int(idx[0]) if idx.size else None
+
+    def axial_positions(self, nodes: NDArray[np.int64], u: Array) -> Array:
+        return (self.X[nodes] + u[nodes] - self.p) @ self.v
+
+    def relocate(self, point: Array, eligible: NDArray[np.bool_], radius: float) -> int | None:
+        reloc = relocate_to_point(
+            self.X,
+            self.u,
+            self.tets,
+            self.incidence,
+            point,
+            eligible,
+            radius,
+            min_dihedral_deg=self.settings.min_dihedral_deg,
+        )
+        if reloc is None:
+            return None
+        k = reloc.node
+        self.X[k] = reloc.reference_position
+        self.u[k] = point - reloc.reference_position
+        self.asm.set_reference(self.X)
+        self.targets.locate(self.X, self.tets)
+        log.debug("relocated node %d by %.3f mm onto %s", k, reloc.distance_mm, point)
+        return k
+
+    def constraints_and_forces(self, depth: float) -> tuple[NodalConstraints, Array]:
+        nodes = self.needle_nodes()
+        st = self.state[nodes]
+        frames = np.broadcast_to(self.R, (nodes.size, 3, 3))
+        mask = np.ones((nodes.size, 3), dtype=bool)
+        slip = st == NodeState.SLIP
+        mask[slip, 0] = False
+        target = self.p + self.axial[nodes, None] * self.v  # on-axis targets of stuck/tip nodes
+        target[slip] = self.p  # only the normal components of slipping nodes are used
+        values = np.einsum("ij,kj->ki", self.R, target - self.X[nodes])
+        needle = NodalConstraints(nodes, frames, mask, values)
+        forces = np.zeros((self.n, 3))
+        if np.any(slip):
+            lengths = friction_lengths(self.axial_positions(nodes, self.u), depth, self.cap)
+            forces[nodes[slip]] = (self.law.kinetic_N_per_mm * lengths[slip])[:, None] * self.v
+        return NodalConstraints.concatenate([self.supports, needle]), forces
+
+    # ------------------------------------------------------------------ phases
+    def enter(self) -> None:
+        eligible = self.boundary & ~self.held
+        node = self.relocate(self.p.copy(), eligible, 1.5 * self.h)
+        if node is None:
+            raise InsertionError(
+                f"no free surface node within {1.5 * self.h:.2f} mm of the insertion point "
+                f"{self.p.tolist()} mm: is the point on the tissue surface?"
+            )
+        self.state[node] = NodeState.TIP
+        self.axial[node] = 0.0
+
+    def step(self, depth: float, delta: float) -> StepRecord:
+        st = self.settings
+        tip = self.p + depth * self.v
+        self.axial[self.state == NodeState.STUCK] += delta
+        relocated = None
+        if self.tip_node() is None and self.punctured:
+            eligible = (self.state == NodeState.FREE) & ~self.held & ~self.boundary
+            relocated = self.relocate(tip, eligible, st.pickup_radius * self.h)
+            if relocated is not None:
+                self.state[relocated] = NodeState.TIP
+        tip_node = self.tip_node()
+        if tip_node is not None:
+            self.axial[tip_node] = depth
+        start_axial = self.axial_positions(np.arange(self.n), self.u)
+        frozen = np.zeros(self.n, dtype=bool)
+        newton_its = 0
+        limit_hit = True
+        passes = 0
+        reaction = np.zeros((self.n, 3))
+        for passes in range(1, st.max_state_iterations + 1):  # noqa: B007
+            cons, forces = self.constraints_and_forces(depth)
+            eq = solve_equilibrium(
+                self.asm, cons, forces, u_start=self.u, f_start=self.f, options=st.newton
+            )
+            newton_its += eq.iterations
+            self.u, self.f, reaction = eq.displacement.copy(), forces, eq.reaction
+            nodes = self.needle_nodes()
+            axial_now = self.axial_positions(nodes, self.u)
+            rel_slip = delta - (axial_now - start_axial[nodes])
+            lengths = friction_lengths(axial_now, depth, self.cap)
+            threshold = self.law.cutting_N if self.punctured else self.law.puncture_N
+            new = next_states(
+                self.state[nodes],
+                reaction[nodes] @ self.v,
+                lengths,
+                rel_slip,
+                self.law,
+                threshold,
+                frozen=frozen[nodes],
+            )
+            changed = new != self.state[nodes]
+            if not changed.any():
+                limit_hit = False
+                break
+            for k, old, nw in zip(
+                nodes[changed], self.state[nodes][changed], new[changed], strict=True
+            ):
+                if nw == NodeState.SLIP:
+                    frozen[k] = True
+                if old == NodeState.TIP and not self.punctured:
+                    self.punctured = True
+                    self.puncture_depth = depth
+                if nw == NodeState.STUCK:
+                    self.axial[k] = self.axial_positions(np.array([k]), self.u)[0]
+            self.state[nodes] = new
+        if limit_hit:
+            log.warning(
+                "stick-slip states still changing after %d passes at depth %.2f mm",
+                st.max_state_iterations,
+                depth,
+            )
+        nodes = self.needle_nodes()
+        total = reaction[nodes].sum(axis=0) + self.f[nodes].sum(axis=0)
+        return StepRecord(
+            depth_mm=float(depth),
+            axial_force_N=float(total @ self.v),
+            n_stuck=int(np.sum(self.state == NodeState.STUCK)),
+            n_slipping=int(np.sum(self.state == NodeState.SLIP)),
+            tip_node=self.tip_node(),
+            newton_iterations=newton_its,
+            state_iterations=passes,
+            state_limit_hit=limit_hit,
+            relocated_node=relocated,
+            targets=self.targets.positions(self.X + self.u, self.tets),
+        )
+
+    def frame(self, depth: float) -> Frame:
+        return Frame(
+            depth_mm=float(depth),
+            reference_nodes=self.X.copy(),
+            displacement=self.u.copy(),
+            node_state=self.state.copy(),
+            stress=self.asm.cauchy_stress(self.u.reshape(-1)),
+            tip=self.p + depth * self.v,
+        )
+
+
+def simulate_insertion(
+    tissue: Tissue,
+    pose: NeedlePose,
+    law: StickSlipLaw,
+    targets: ArrayLike,
+    settings: InsertionSettings | None = None,
+    progress: Callable[[StepRecord], None] | None = None,
+) -> InsertionResult:
+    """Insert the needle quasi-statically from the surface to ``pose.depth_mm``.
+
+    Parameters
+    ----------
+    tissue : Tissue
+    pose : NeedlePose, insertion point on the tissue surface, heading, final depth
+    law : StickSlipLaw
+    targets : (k, 3) mm, material points in undeformed coordinates (inside the tissue)
+    settings : InsertionSettings, optional
+    progress : callable, optional, called with each StepRecord (the CLI draws a bar with it)
+
+    Returns
+    -------
+    InsertionResult
+
+    Raises
+    ------
+    InsertionError
+        If no surface node can take the needle at the insertion point.
+    SolverError
+        If equilibrium fails at some step; the message names the depth.
+    ValueError
+        If a target lies outside the tissue.
+    """
+    st = settings or InsertionSettings()
+    run = _Insertion(tissue, pose, law, targets, st)
+    targets_initial = run.targets.positions(run.X + run.u, run.tets)
+    run.enter()
+    steps: list[StepRecord] = []
+    frames: list[Frame] = [run.frame(0.0)] if st.keep_frames else []
+    previous = 0.0
+    for k, depth in enumerate(depth_schedule(pose.depth_mm, st.step_mm)):
+        try:
+            record = run.step(float(depth), float(depth - previous))
+        except SolverError as exc:
+            raise type(exc)(
+                f"at tip depth {depth:.2f} mm (step {k + 1}): {exc}",
+                reason=exc.reason,
+                last_converged=exc.last_converged,
+                load_fraction=exc.load_fraction,
+            ) from exc
+        previous = float(depth)
+        steps.append(record)
+        if st.keep_frames:
+            frames.append(run.frame(float(depth)))
+        if progress is not None:
+            progress(record)
+    final = run.targets.positions(run.X + run.u, run.tets)
+    errors = pose.distance_to_segment(final)
+    return InsertionResult(
+        pose=pose,
+        targets_initial=targets_initial,
+        targets_final=final,
+        target_errors_mm=errors,
+        error_mm=float(errors.sum()),
+        steps=steps,
+        reference_nodes=run.X.copy(),
+        displacement=run.u.copy(),
+        node_state=run.state.copy(),
+        puncture_depth_mm=run.puncture_depth,
+        frames=frames,
+    )
