@@ -64,9 +64,8 @@ CASES = {
 
 def test_closed_form_stresses_match_notes():
     def sig(F):
-        return NeoHookean(lam=LAM, mu=MU).cauchy_stress(
-            F[None], np.array([LAM]), np.array([MU])
-        )[0]  # noqa: E731
+        return NeoHookean(lam=LAM, mu=MU).cauchy_stress(F[None], np.array([LAM]), np.array([MU]))[0]  # noqa: E731
+
     s = sig(CASES["uniaxial"])
     assert abs(s[1, 1]) < 1e-12 and abs(s[2, 2]) < 1e-12
     s = sig(CASES["equibiaxial"])

@@ -111,10 +111,18 @@ class InsertionSettings:
 
 @dataclass
 class StepRecord:
-    """What happened in one needle step."""
+    """What happened in one needle step.
+
+    ``axial_force_N`` is the force along the needle axis that the needle exerts on the tissue
+    (the insertion force, N); ``needle_force_N`` (3,) the whole force vector of the needle on the
+    tissue, ``support_force_N`` (3,) that of the supports (they balance: no other load acts).
+    ``targets`` (k, 3) mm are the target positions after the step.
+    """
 
     depth_mm: float
     axial_force_N: float
+    needle_force_N: Array
+    support_force_N: Array
     n_stuck: int
     n_slipping: int
     tip_node: int | None
@@ -349,6 +357,8 @@ class _Insertion:
         return StepRecord(
             depth_mm=float(depth),
             axial_force_N=float(total @ self.v),
+            needle_force_N=total,
+            support_force_N=reaction[self.supports.nodes].sum(axis=0),
             n_stuck=int(np.sum(self.state == NodeState.STUCK)),
             n_slipping=int(np.sum(self.state == NodeState.SLIP)),
             tip_node=self.tip_node(),
