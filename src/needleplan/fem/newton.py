@@ -6,7 +6,8 @@ values and the external forces linearly from their values at the start state to 
 ones; a failed increment is halved (cut-back) and retried from the last converged state.
 
 Convergence of an increment: ``||r_free|| <= rtol * max(||f_int||, ||f_ext||) + atol + r_eps``
-and ``||du|| <= dtol * ||u||`` (the increment test is skipped for linear materials), where
+and ``||du|| <= dtol * ||u|| + 1e-9 L`` (L the body size; the increment test is skipped for
+linear materials and for residuals at round-off level), where
 ``r_eps`` is the round-off level of the residual (1e3 machine epsilons of the forces a unit strain
 produces), so that stress-free states such as rigid motions converge.
 """
@@ -142,7 +143,8 @@ class _Increment:
                 1.0 + float(np.abs(v_target).max(initial=0.0))
             )
             if it > 0 and closed and rnorm <= tol:
-                if not nonlinear or dnorm <= opt.dtol * max(float(np.linalg.norm(u)), 1e-12):
+                small_step = dnorm <= opt.dtol * float(np.linalg.norm(u)) + 1e-9 * self.size
+                if not nonlinear or small_step or rnorm <= 10 * self.roundoff:
                     return u, cache
             if not np.isfinite(rnorm) or (r0 is not None and rnorm > 1e10 * max(r0, ref)):
                 raise ConvergenceError(

@@ -1,0 +1,146 @@
+"""Insertion simulation against independent facts (issue: physics checks of the needle model)."""
+
+import numpy as np
+import pytest
+
+from needleplan.fem.assembly import shape_gradients
+from needleplan.insertion import InsertionSettings, Tissue, depth_schedule, simulate_insertion
+from needleplan.mesh.tetmesh import TetMesh, signed_volumes
+from needleplan.needle import NeedlePose, NodeState, StickSlipLaw
+from needleplan.scenario import Scenario
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return Scenario.default().build()
+
+
+@pytest.fixture(scope="module")
+def default_run(problem):
+    settings = InsertionSettings(step_mm=1.0, keep_frames=True)
+    return simulate_insertion(problem.tissue, problem.pose, problem.law, problem.targets, settings)
+
+
+def test_depth_schedule_ends_exactly_at_depth():
+    d = depth_schedule(55.0, 1.0)
+    assert d.size == 55 and d[-1] == 55.0 and np.allclose(np.diff(d), 1.0)
+    d = depth_schedule(10.5, 1.0)
+    assert d.size == 11 and d[-1] == 10.5 and np.diff(d).max() <= 1.0
+
+
+def test_targets_move_in_the_insertion_direction(default_run, problem):
+    moved = default_run.targets_final - default_run.targets_initial
+    along = moved @ problem.pose.direction
+    assert np.all(along > 1.0)  # mm: friction drags the tissue with the needle
+    lateral = np.linalg.norm(moved - along[:, None] * problem.pose.direction, axis=1)
+    assert np.all(lateral < along)
+    np.testing.assert_allclose(default_run.targets_initial, problem.targets, atol=1e-12)
+
+
+def test_error_is_the_sum_of_target_to_segment_distances(default_run, problem):
+    pose = problem.pose
+    x = default_run.targets_final
+    expected = 0.0
+    for p in x:  # brute force over points sampled densely along the segment
+        s = np.linspace(0.0, pose.depth_mm, 200001)
+        expected += np.min(np.linalg.norm(pose.point_at(s) - p, axis=1))
+    assert default_run.error_mm == pytest.approx(expected, abs=1e-3)
+
+
+def test_needle_and_support_forces_balance(default_run, problem):
+    v = problem.pose.direction
+    for s in default_run.steps:
+        scale = max(1.0, np.abs(s.needle_force_N).max())
+        np.testing.assert_allclose(s.needle_force_N + s.support_force_N, 0.0, atol=1e-6 * scale)
+        assert s.axial_force_N == pytest.approx(float(s.needle_force_N @ v), abs=1e-12)
+    forces = np.array([s.axial_force_N for s in default_run.steps])
+    assert forces[-1] > 2.0 and forces.max() < 30.0  # N: clinical range is a few N to ~15 N
+
+
+def test_friction_acts_and_states_are_counted(default_run):
+    last = default_run.steps[-1]
+    assert last.n_stuck + last.n_slipping >= 3
+    assert default_run.puncture_depth_mm is not None and default_run.puncture_depth_mm > 0
+    states = default_run.node_state
+    assert np.sum(states == NodeState.SLIP) == last.n_slipping
+    assert not any(s.state_limit_hit for s in default_run.steps)
+
+
+def test_relocation_keeps_every_element_positive(default_run, problem):
+    tets = problem.tissue.mesh.tets
+    relocated = [s.relocated_node for s in default_run.steps if s.relocated_node is not None]
+    assert relocated  # mesh adaptation happened
+    for frame in default_run.frames:
+        assert signed_volumes(frame.reference_nodes, tets).min() > 0
+        assert signed_volumes(frame.reference_nodes + frame.displacement, tets).min() > 0
+    shape_gradients(default_run.reference_nodes, tets)  # raises on a non-positive element
+    # nodes on the needle sit on the needle line in the deformed configuration
+    x = default_run.reference_nodes + default_run.displacement
+    on = np.flatnonzero(default_run.node_state != NodeState.FREE)
+    pose = problem.pose
+    rel = x[on] - pose.insertion_point
+    lateral = rel - np.outer(rel @ pose.direction, pose.direction)
+    assert np.abs(lateral).max() < 1e-6
+
+
+def test_zero_friction_and_no_tip_forces_leave_the_tissue_at_rest(problem):
+    law = StickSlipLaw(0.0, 0.0, 0.0, 0.0)
+    res = simulate_insertion(problem.tissue, problem.pose, law, problem.targets)
+    assert np.abs(res.targets_final - res.targets_initial).max() < 1e-6
+    assert res.error_mm == pytest.approx(
+        float(problem.pose.distance_to_segment(problem.targets).sum()), abs=1e-6
+    )
+    assert res.max_force_N < 1e-6
+
+
+def _rotation(axis, angle):
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def test_rigid_motion_of_the_whole_problem_moves_the_result(problem, default_run):
+    Q = _rotation([0.3, 0.5, 0.8], 0.7)
+    shift = np.array([5.0, -3.0, 2.0])
+    m = problem.tissue.mesh
+    mesh = TetMesh(m.nodes @ Q.T + shift, m.tets, m.regions, m.node_sets)
+    tissue = Tissue(mesh, problem.tissue.material, problem.tissue.fixed_nodes)
+    pose = NeedlePose(
+        Q @ problem.pose.insertion_point + shift, Q @ problem.pose.direction, problem.pose.depth_mm
+    )
+    res = simulate_insertion(tissue, pose, problem.law, problem.targets @ Q.T + shift)
+    np.testing.assert_allclose(
+        res.targets_final, default_run.targets_final @ Q.T + shift, atol=1e-8
+    )
+    assert res.error_mm == pytest.approx(default_run.error_mm, abs=1e-8)
+
+
+def test_halving_the_step_changes_final_targets_by_less_than_0_1_mm(problem, default_run):
+    res = simulate_insertion(
+        problem.tissue, problem.pose, problem.law, problem.targets, InsertionSettings(step_mm=0.5)
+    )
+    assert np.abs(res.targets_final - default_run.targets_final).max() < 0.1
+
+
+def test_results_are_deterministic(problem, default_run):
+    res = simulate_insertion(
+        problem.tissue, problem.pose, problem.law, problem.targets, InsertionSettings(step_mm=1.0)
+    )
+    assert np.array_equal(res.targets_final, default_run.targets_final)
+    assert [s.axial_force_N for s in res.steps] == [s.axial_force_N for s in default_run.steps]
+
+
+def test_a_needle_on_the_mirror_plane_stays_on_it(default_run):
+    # the phantom is mirror-symmetric about x = 45 and the needle runs in that plane
+    np.testing.assert_allclose(default_run.targets_final[:, 0], 45.0, atol=1e-9)
+
+
+def test_bad_inputs_are_reported(problem):
+    outside = np.array([[200.0, 0.0, 0.0]])
+    with pytest.raises(ValueError, match="outside the tissue"):
+        simulate_insertion(problem.tissue, problem.pose, problem.law, outside)
+    off_surface = NeedlePose.from_angles([45.0, 140.0, 30.0], 0.0, 0.0, 40.0)
+    from needleplan.insertion import InsertionError
+
+    with pytest.raises(InsertionError, match="insertion point"):
+        simulate_insertion(problem.tissue, off_surface, problem.law, problem.targets)
