@@ -3,6 +3,7 @@
 Units everywhere: millimetres (mm), newtons (N), megapascals (MPa = N/mm^2).
 """
 
+from needleplan.api import simulate
 from needleplan.errors import (
     ConvergenceError,
     ElementInversionError,
@@ -34,6 +35,7 @@ __all__ = [
     "NodalConstraints",
     "StaticResult",
     "TetMesh",
+    "simulate",
     "solve_static",
     "__version__",
 ]

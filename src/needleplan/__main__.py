@@ -1,0 +1,5 @@
+"""``python -m needleplan``: the command-line interface."""
+
+from needleplan.cli import main
+
+main()

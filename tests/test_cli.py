@@ -1,0 +1,111 @@
+"""Command-line interface: outputs, overrides, validation errors, no half-written output."""
+
+import json
+import xml.etree.ElementTree as ET
+
+import meshio
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from needleplan.cli import app
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "run"
+    res = runner.invoke(app, ["simulate", "--out", str(out), "--quiet",
+                              "--set", "needle.depth_mm=30", "--set", "simulation.step_mm=2"])
+    assert res.exit_code == 0, res.output
+    return out, res.output
+
+
+def test_simulate_writes_documented_outputs(simulated):
+    out, text = simulated
+    data = json.loads((out / "result.json").read_text())
+    for key in ("targets_initial", "targets_final", "error_mm", "needle", "steps"):
+        assert key in data
+    for key in ("insertion_point", "direction", "yaw_deg", "pitch_deg", "depth_mm"):
+        assert key in data["needle"]
+    assert data["needle"]["depth_mm"] == 30.0
+    assert len(data["steps"]) == 15
+    step = data["steps"][-1]
+    assert step["depth_mm"] == pytest.approx(30.0)
+    for key in ("axial_force_N", "n_stuck", "n_slipping", "newton_iterations"):
+        assert key in step
+    # error is consistent with the reported target positions and needle segment
+    p = np.array(data["needle"]["insertion_point"])
+    v = np.array(data["needle"]["direction"])
+    x = np.array(data["targets_final"])
+    s = np.clip((x - p) @ v, 0, 30.0)
+    assert data["error_mm"] == pytest.approx(np.linalg.norm(x - p - s[:, None] * v, axis=1).sum())
+    assert "error" in text and "mm" in text
+    assert (out / "force_depth.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_time_series_opens_and_has_fields(simulated):
+    out, _ = simulated
+    root = ET.parse(out / "insertion.pvd").getroot()
+    files = [d.get("file") for d in root.iter("DataSet")]
+    times = [float(d.get("timestep")) for d in root.iter("DataSet")]
+    assert len(files) == 16 and times[0] == 0.0 and times[-1] == pytest.approx(30.0)
+    m = meshio.read(out / files[-1])
+    assert set(m.point_data) >= {"displacement_mm", "node_state"}
+    assert set(m.cell_data) >= {"region", "cauchy_stress_MPa"}
+    ref = m.point_data["reference_position_mm"] + m.point_data["displacement_mm"]
+    np.testing.assert_allclose(m.points, ref, atol=1e-9)
+    needle = meshio.read(out / "insertion_needle_0015.vtu")
+    np.testing.assert_allclose(needle.points[-1], [45.0, 40.0, 30.0], atol=1e-9)
+
+
+def test_bad_scenario_names_file_field_and_value(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[needle]\nyaw_deg = 'sideways'\n[interaction]\ncutting_force_N = -2\n")
+    out = tmp_path / "never"
+    res = runner.invoke(app, ["simulate", str(bad), "--out", str(out), "--quiet"])
+    assert res.exit_code == 2
+    msg = " ".join(res.output.split())
+    assert "bad.toml" in msg and "needle.yaw_deg" in msg and "'sideways'" in msg
+    assert "interaction.cutting_force_N" in msg and "-2" in msg
+    assert not out.exists()
+    assert not list(tmp_path.glob(".never*"))
+
+
+def test_override_errors_are_clear(tmp_path):
+    res = runner.invoke(app, ["simulate", "--out", str(tmp_path / "o"), "--quiet",
+                              "--set", "needle.depth_mm=-5"])
+    assert res.exit_code == 2
+    assert "needle.depth_mm" in res.output and "-5" in res.output
+    res = runner.invoke(app, ["simulate", "--out", str(tmp_path / "o"), "--quiet",
+                              "--set", "needle.colour=red"])
+    assert res.exit_code == 2 and "needle.colour" in res.output
+
+
+def test_failed_run_leaves_no_output(tmp_path):
+    out = tmp_path / "out"
+    res = runner.invoke(app, ["simulate", "--out", str(out), "--quiet",
+                              "--set", "targets.points_mm=[[500.0, 0.0, 0.0]]"])
+    assert res.exit_code == 2 and "outside the tissue" in res.output
+    assert not out.exists()
+
+
+def test_schema_and_validate(tmp_path):
+    res = runner.invoke(app, ["schema", "--output", str(tmp_path / "s.json")])
+    assert res.exit_code == 0
+    schema = json.loads((tmp_path / "s.json").read_text())
+    assert "needle" in schema["properties"]
+    sc = tmp_path / "sc.yaml"
+    sc.write_text("needle:\n  yaw_deg: 5.0\n")
+    res = runner.invoke(app, ["validate", str(sc)])
+    assert res.exit_code == 0 and '"yaw_deg": 5.0' in res.output
+
+
+def test_mesh_command_writes_a_readable_mesh(tmp_path):
+    res = runner.invoke(app, ["mesh", str(tmp_path / "m.vtu")])
+    assert res.exit_code == 0, res.output
+    from needleplan.mesh.io import read_mesh
+
+    m = read_mesh(tmp_path / "m.vtu")
+    assert m.n_nodes == 653 and set(np.unique(m.regions)) == {0, 1}
