@@ -234,12 +234,19 @@ def compare(asm: Assembler, u: Array) -> dict[str, float]:
 
 # --------------------------------------------------------------------------------- solves
 def newton_iteration(
-    asm: Assembler, u: Array, free: NDArray[np.int64], pd: NDArray[np.int64], pv: Array, name: str
+    asm: Assembler,
+    u: Array,
+    free: NDArray[np.int64],
+    pd: NDArray[np.int64],
+    pv: Array,
+    name: str,
+    on_phase: Callable[[dict[str, float]], None] | None = None,
 ) -> dict[str, float]:
     """One Newton iteration as in needleplan.fem.newton (no line search), with phase times (s).
 
     assembly: force_and_tangent; extract: free-dof residual, prescribed-gap term and K_free;
-    factor: factorize(name, K_free); solve: one back-substitution.
+    factor: factorize(name, K_free); solve: one back-substitution. ``on_phase`` gets the
+    assembly and extraction times before the factorization starts.
     """
     t0 = time.perf_counter()
     f_int, K = asm.force_and_tangent(u)
@@ -251,6 +258,8 @@ def newton_iteration(
         rhs = rhs - K_f[:, pd] @ gap
     K_ff = K_f[:, free]
     t2 = time.perf_counter()
+    if on_phase is not None:
+        on_phase({"assembly": t1 - t0, "extract": t2 - t1})
     solve = factorize(name, K_ff)
     t3 = time.perf_counter()
     d = solve(rhs)
@@ -294,14 +303,18 @@ def _solve_child(
         rss0 = _vm_kib()
         conn.send(("start", {"rss_start_kib": rss0}))
         start = time.perf_counter()
-        warm = newton_iteration(asm, u, free, pd, pv, name)
+
+        def report(phases: dict[str, float]) -> None:
+            conn.send(("phase", phases))
+
+        warm = newton_iteration(asm, u, free, pd, pv, name, report)
         kept = 0
         if warm["total"] >= WARMUP_BELOW_S:
             conn.send(("sample", warm | {"peak_rss_kib": _peak_rss_kib()}))
             kept = 1
         last = warm["total"]
         while kept < repeats and time.perf_counter() - start + last < budget_s:
-            it = newton_iteration(asm, u, free, pd, pv, name)
+            it = newton_iteration(asm, u, free, pd, pv, name, report)
             conn.send(("sample", it | {"peak_rss_kib": _peak_rss_kib()}))
             last = it["total"]
             kept += 1
@@ -361,6 +374,7 @@ def run_solver(
     samples: list[dict[str, float]] = []
     status, error, rss_start = "timeout", None, None
     peak_at_kill = None
+    pending: dict[str, float] | None = None  # phases of an iteration whose factor is running
     while True:
         remaining = deadline - time.perf_counter()
         if remaining <= 0 or not recv.poll(remaining):
@@ -372,8 +386,11 @@ def run_solver(
             break
         if kind == "start":
             rss_start = payload["rss_start_kib"]
+        elif kind == "phase":
+            pending = payload
         elif kind == "sample":
             samples.append(payload)
+            pending = None
         elif kind == "done":
             status = "ok"
             break
@@ -402,6 +419,9 @@ def run_solver(
     for phase in ("assembly", "extract", "factor", "solve", "factor_solve", "total"):
         if samples:
             out[phase] = stats([s[phase] for s in samples])
+    if not samples and pending is not None:
+        # The phases that ended before the factorization that did not.
+        out["unfinished_iteration"] = {k: stats([v]) for k, v in pending.items()}
     if samples:
         out["relative_residual_max"] = max(s["relative_residual"] for s in samples)
     return out
@@ -569,9 +589,12 @@ def _sig(x: float, digits: int = 3) -> str:
 
 
 def _solver_cell(r: dict[str, Any], phase: str) -> str:
-    if r["status"] == "timeout":
-        return f"did not finish in {r['timeout_s']:g} s"
-    if r["status"] == "error":
+    if r["status"] in ("timeout", "error"):
+        before = r.get("unfinished_iteration", {})
+        if phase in before:  # a phase that ended before the factorization that did not
+            return _mm(before[phase])
+        if r["status"] == "timeout":
+            return f"did not finish in {r['timeout_s']:g} s"
         return f"failed: {r['error']}"[:80]
     cell = _mm(r.get(phase))
     if r["status"] == "partial":

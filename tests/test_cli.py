@@ -16,8 +16,19 @@ runner = CliRunner()
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "run"
-    res = runner.invoke(app, ["simulate", "--out", str(out), "--quiet",
-                              "--set", "needle.depth_mm=30", "--set", "simulation.step_mm=2"])
+    res = runner.invoke(
+        app,
+        [
+            "simulate",
+            "--out",
+            str(out),
+            "--quiet",
+            "--set",
+            "needle.depth_mm=30",
+            "--set",
+            "simulation.step_mm=2",
+        ],
+    )
     assert res.exit_code == 0, res.output
     return out, res.output
 
@@ -74,19 +85,30 @@ def test_bad_scenario_names_file_field_and_value(tmp_path):
 
 
 def test_override_errors_are_clear(tmp_path):
-    res = runner.invoke(app, ["simulate", "--out", str(tmp_path / "o"), "--quiet",
-                              "--set", "needle.depth_mm=-5"])
+    res = runner.invoke(
+        app, ["simulate", "--out", str(tmp_path / "o"), "--quiet", "--set", "needle.depth_mm=-5"]
+    )
     assert res.exit_code == 2
     assert "needle.depth_mm" in res.output and "-5" in res.output
-    res = runner.invoke(app, ["simulate", "--out", str(tmp_path / "o"), "--quiet",
-                              "--set", "needle.colour=red"])
+    res = runner.invoke(
+        app, ["simulate", "--out", str(tmp_path / "o"), "--quiet", "--set", "needle.colour=red"]
+    )
     assert res.exit_code == 2 and "needle.colour" in res.output
 
 
 def test_failed_run_leaves_no_output(tmp_path):
     out = tmp_path / "out"
-    res = runner.invoke(app, ["simulate", "--out", str(out), "--quiet",
-                              "--set", "targets.points_mm=[[500.0, 0.0, 0.0]]"])
+    res = runner.invoke(
+        app,
+        [
+            "simulate",
+            "--out",
+            str(out),
+            "--quiet",
+            "--set",
+            "targets.points_mm=[[500.0, 0.0, 0.0]]",
+        ],
+    )
     assert res.exit_code == 2 and "outside the tissue" in res.output
     assert not out.exists()
 

@@ -30,7 +30,9 @@ out = Console(soft_wrap=True)
 
 ScenarioArg = Annotated[
     Path | None,
-    typer.Argument(help="Scenario file (.toml, .yaml, .json); default: the embedded paper scenario."),
+    typer.Argument(
+        help="Scenario file (.toml, .yaml, .json); default: the embedded paper scenario."
+    ),
 ]
 OutOpt = Annotated[Path, typer.Option("--out", "-o", help="Output directory.")]
 SetOpt = Annotated[
@@ -109,8 +111,12 @@ def simulate(
         wall = time.perf_counter() - t0
         with staged_directory(out_dir) as stage:
             write_insertion_outputs(
-                result, stage, mesh=problem.tissue.mesh, needle=problem.needle,
-                time_series=sc.output.time_series, force_plot=sc.output.force_plot,
+                result,
+                stage,
+                mesh=problem.tissue.mesh,
+                needle=problem.needle,
+                time_series=sc.output.time_series,
+                force_plot=sc.output.force_plot,
                 extra={"wall_time_s": wall, "scenario": sc.model_dump(mode="json")},
             )
     mesh = problem.tissue.mesh
@@ -139,8 +145,9 @@ def demo(
 
 
 @app.command()
-def validate(scenario: Annotated[Path, typer.Argument(help="Scenario file.")],
-             overrides: SetOpt = None) -> None:
+def validate(
+    scenario: Annotated[Path, typer.Argument(help="Scenario file.")], overrides: SetOpt = None
+) -> None:
     """Check a scenario file and print the validated scenario as JSON."""
     with _user_errors():
         sc = _load(scenario, overrides)
@@ -164,8 +171,12 @@ def schema(
 
 @app.command()
 def mesh(
-    output: Annotated[Path, typer.Argument(help="Output mesh file (any meshio format: .vtu, .msh, .xdmf, ...).")],
-    scenario: Annotated[Path | None, typer.Option("--scenario", help="Take the mesh from this scenario.")] = None,
+    output: Annotated[
+        Path, typer.Argument(help="Output mesh file (any meshio format: .vtu, .msh, .xdmf, ...).")
+    ],
+    scenario: Annotated[
+        Path | None, typer.Option("--scenario", help="Take the mesh from this scenario.")
+    ] = None,
     overrides: SetOpt = None,
 ) -> None:
     """Build (or read) the scenario's mesh, report its quality and write it."""

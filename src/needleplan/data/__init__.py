@@ -1,0 +1,1 @@
+"""Package data: the embedded default scenario (default.toml)."""

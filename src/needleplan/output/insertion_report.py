@@ -131,8 +131,11 @@ def write_insertion_outputs(
             events["puncture"] = result.puncture_depth_mm
         written.append(
             plot_force_depth(
-                depth, force, directory / "force_depth.png",
-                title="Needle insertion force", annotations=events,
+                depth,
+                force,
+                directory / "force_depth.png",
+                title="Needle insertion force",
+                annotations=events,
             )
         )
     return written
