@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -229,6 +230,7 @@ class _Insertion:
         self.targets.locate(self.X, self.tets)
         self.punctured = False
         self.puncture_depth: float | None = None
+        self.cache: tuple[Array, Any] | None = None  # (f_int, tangent) assembled at self.u
 
     # ------------------------------------------------------------------ helpers
     def needle_nodes(self) -> NDArray[np.int64]:
@@ -258,6 +260,7 @@ class _Insertion:
         self.X[k] = reloc.reference_position
         self.u[k] = point - reloc.reference_position
         self.asm.set_reference(self.X)
+        self.cache = None
         self.targets.locate(self.X, self.tets)
         log.debug("relocated node %d by %.3f mm onto %s", k, reloc.distance_mm, point)
         return k
@@ -313,8 +316,15 @@ class _Insertion:
         for passes in range(1, st.max_state_iterations + 1):  # noqa: B007
             cons, forces = self.constraints_and_forces(depth)
             eq = solve_equilibrium(
-                self.asm, cons, forces, u_start=self.u, f_start=self.f, options=st.newton
+                self.asm,
+                cons,
+                forces,
+                u_start=self.u,
+                f_start=self.f,
+                options=st.newton,
+                start_state=self.cache,
             )
+            self.cache = (eq.internal_force.reshape(-1), eq.tangent)
             newton_its += eq.iterations
             self.u, self.f, reaction = eq.displacement.copy(), forces, eq.reaction
             nodes = self.needle_nodes()

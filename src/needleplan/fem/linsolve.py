@@ -51,11 +51,6 @@ def factorize(name: str, matrix: sp.spmatrix) -> Solve:
     return factory(matrix)
 
 
-def _singular(lu: spla.SuperLU) -> bool:
-    pivots = np.abs(lu.U.diagonal())
-    return bool(pivots.size) and not pivots.min() > 1e-13 * pivots.max()
-
-
 def _singular_error() -> SolverError:
     return SolverError(
         "the tangent stiffness matrix is singular: the body can move rigidly (fix enough "
@@ -81,15 +76,11 @@ def _scipy_superlu(matrix: sp.spmatrix) -> Solve:
         x = lu.solve(probe)
         scale = float(abs(A).sum(axis=1).max()) * float(np.abs(x).max()) + 1.0
         if np.all(np.isfinite(x)) and float(np.abs(A @ x - probe).max()) <= 1e-10 * scale:
-            if _singular(lu):
-                raise _singular_error()
             return lu.solve
     try:
         lu = spla.splu(A, permc_spec="COLAMD")
     except RuntimeError as exc:  # exactly singular matrix
         raise _singular_error() from exc
-    if _singular(lu):
-        raise _singular_error()
     return lu.solve
 
 

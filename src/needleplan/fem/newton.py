@@ -171,10 +171,11 @@ class _Increment:
             d_loc[self.pd] = gap
             d = self.glob(d_loc)
             self.iterations += 1
-            if float(np.abs(d).max(initial=0.0)) > 1e3 * self.size:
+            if not float(np.abs(d).max(initial=0.0)) <= 1e3 * self.size:
                 raise ConvergenceError(
                     f"Newton diverged: an increment of {np.abs(d).max():.3e} mm is far larger "
-                    f"than the body ({self.size:.3e} mm)",
+                    f"than the body ({self.size:.3e} mm); the tangent is (nearly) singular: "
+                    "is rigid-body motion prevented by the supports?",
                     reason="diverged",
                 )
             u, cache, alpha = self._line_search(u, d, f_ext, rnorm if closed else None)
@@ -221,6 +222,7 @@ def solve_equilibrium(
     f_start: Array | None = None,
     options: NewtonOptions | None = None,
     initial_increment: float = 1.0,
+    start_state: tuple[Array, sp.csr_matrix] | None = None,
 ) -> EquilibriumResult:
     """Equilibrium under prescribed components and dead loads, stepping the load as needed.
 
@@ -238,6 +240,8 @@ def solve_equilibrium(
     options : NewtonOptions, optional
     initial_increment : float
         First load increment as a fraction of the whole step.
+    start_state : (internal force (3n,), tangent), optional
+        Already assembled at ``u_start`` (saves one assembly when solves follow each other).
 
     Raises
     ------
@@ -261,7 +265,7 @@ def solve_equilibrium(
     v0 = inc.local(u)[inc.pd]
     t, dt = 0.0, min(max(initial_increment, 1e-6), 1.0)
     cutbacks = increments = 0
-    cache = None
+    cache = start_state
     while t < 1.0:
         t_new = min(1.0, t + dt)
         if 1.0 - t_new < 1e-12:

@@ -1,0 +1,274 @@
+"""The paper's iterative line-fit optimizer (section IV, steps 1-6).
+
+It needs only a function ``simulate(pose) -> displaced targets (k, 3)``: any tissue model works
+(neo-Hookean, linear, a user's own), as the paper stresses. The loop:
+
+1. start on the line through the undeformed targets (SVD fit), entering at its intersection
+   with the front surface, depth to the distal target;
+2. simulate the insertion, get the displaced targets u_i;
+3. fit a 3D line to them: centroid and first right singular vector of the centred matrix
+   (eqs. 10-13), oriented into the tissue;
+4. new insertion point = intersection of that line with the front surface plane;
+5. new depth = distance from the insertion point to the foot of the perpendicular from the
+   distal target (eq. 14);
+6. stop when the parameters (x_s, z_s, yaw, pitch, depth) no longer change.
+
+Stop rule ([choice], documented in docs/physics.md): every component changes by less than
+``tolerance_rel`` (1 %) of its own magnitude or by less than an absolute floor (0.1 mm for
+lengths, 0.1 degree for angles), whichever is larger. A single norm over mixed mm and degrees
+would be dominated by depth and x_s and stop too early. The paper's relative norm change is
+reported too.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from needleplan.needle.pose import NeedlePose, angles_from_direction, orthonormal_frame
+
+Array = NDArray[np.float64]
+log = logging.getLogger(__name__)
+
+PARAMETER_NAMES = ("x_s_mm", "z_s_mm", "yaw_deg", "pitch_deg", "depth_mm")
+
+
+@dataclass(frozen=True, eq=False)
+class FrontPlane:
+    """The insertion surface as a plane: a point (3,) mm and the outward unit normal (3,).
+
+    The in-plane coordinates of an insertion point are its components along ``axes`` (2, 3);
+    for the default front face y = 70 with normal +y these are x and z.
+    """
+
+    point: Array
+    normal: Array
+
+    def __post_init__(self) -> None:
+        n = np.asarray(self.normal, dtype=np.float64)
+        if not np.linalg.norm(n) > 0:
+            raise ValueError("front plane normal must be non-zero")
+        object.__setattr__(self, "normal", n / np.linalg.norm(n))
+        object.__setattr__(self, "point", np.asarray(self.point, dtype=np.float64))
+
+    @classmethod
+    def y_plane(cls, y_mm: float) -> FrontPlane:
+        """The plane y = y_mm with outward normal +y (the paper's front surface)."""
+        return cls(np.array([0.0, y_mm, 0.0]), np.array([0.0, 1.0, 0.0]))
+
+    @property
+    def axes(self) -> Array:
+        """Two in-plane unit axes (2, 3): x and z for a y-normal plane."""
+        n = self.normal
+        if abs(abs(n[1]) - 1.0) < 1e-12:
+            return np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+        frame = orthonormal_frame(n)
+        return frame[1:]
+
+    def coordinates(self, point: ArrayLike) -> Array:
+        """In-plane coordinates (2,) mm of a point (for the y-plane: its x and z)."""
+        return self.axes @ np.asarray(point, dtype=np.float64)
+
+
+def fit_line(points: ArrayLike, into: ArrayLike | None = None) -> tuple[Array, Array]:
+    """Least-squares 3D line through points (k, 3): centroid (3,) and unit direction (3,).
+
+    The direction is the right singular vector of the largest singular value of the centred
+    point matrix (paper eqs. 11-13), oriented so that ``direction . into >= 0`` when ``into`` is
+    given. Raises ValueError for fewer than two distinct points.
+    """
+    x = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    centroid = x.mean(axis=0)
+    A = x - centroid
+    if x.shape[0] < 2 or not np.linalg.norm(A) > 0:
+        raise ValueError("a line needs at least two distinct points")
+    _, _, vt = np.linalg.svd(A, full_matrices=False)
+    v = vt[0]
+    if into is not None and float(v @ np.asarray(into, dtype=np.float64)) < 0:
+        v = -v
+    return centroid, v
+
+
+def intersect_plane(point: ArrayLike, direction: ArrayLike, plane: FrontPlane) -> Array:
+    """Intersection (3,) of the line ``point + t direction`` with the plane."""
+    p = np.asarray(point, dtype=np.float64)
+    v = np.asarray(direction, dtype=np.float64)
+    denom = float(v @ plane.normal)
+    if abs(denom) < 1e-9:
+        raise ValueError("the line is parallel to the front surface: no insertion point")
+    t = float((plane.point - p) @ plane.normal) / denom
+    return p + t * v
+
+
+def depth_to_distal(insertion_point: ArrayLike, direction: ArrayLike, distal: ArrayLike) -> float:
+    """Eq. (14): depth (mm) from the insertion point to the distal target's foot on the line."""
+    v = np.asarray(direction, dtype=np.float64)
+    v = v / np.linalg.norm(v)
+    return float((np.asarray(distal, float) - np.asarray(insertion_point, float)) @ v)
+
+
+def pose_from_line(point: Array, direction: Array, targets: Array, plane: FrontPlane) -> NeedlePose:
+    """Steps 4-5: the pose entering where the line meets the plane, depth from the distal target.
+
+    The distal target is the one farthest along the line into the tissue.
+    """
+    entry = intersect_plane(point, direction, plane)
+    along = (targets - entry) @ direction
+    distal = targets[int(np.argmax(along))]
+    depth = depth_to_distal(entry, direction, distal)
+    if not depth > 0:
+        raise ValueError(f"the fitted line reaches the targets at depth {depth:.2f} mm <= 0")
+    return NeedlePose(entry, direction, depth)
+
+
+def initial_pose(targets: ArrayLike, plane: FrontPlane) -> NeedlePose:
+    """Step 1: the needle along the line through the undeformed targets."""
+    t = np.asarray(targets, dtype=np.float64).reshape(-1, 3)
+    point, direction = fit_line(t, into=-plane.normal)
+    return pose_from_line(point, direction, t, plane)
+
+
+def pose_parameters(pose: NeedlePose, plane: FrontPlane) -> Array:
+    """The parameter vector (x_s, z_s, yaw, pitch, depth): mm, mm, deg, deg, mm."""
+    xs, zs = plane.coordinates(pose.insertion_point)
+    yaw, pitch = angles_from_direction(pose.direction)
+    return np.array([xs, zs, yaw, pitch, pose.depth_mm])
+
+
+def parameters_converged(
+    old: Array, new: Array, tolerance_rel: float, min_step_mm: float, min_step_deg: float
+) -> bool:
+    """The component-wise stop rule (see the module docstring)."""
+    floor = np.array([min_step_mm, min_step_mm, min_step_deg, min_step_deg, min_step_mm])
+    scale = np.maximum(tolerance_rel * np.abs(new), floor)
+    return bool(np.all(np.abs(new - old) <= scale))
+
+
+@dataclass
+class PlanIteration:
+    """One simulation of the optimizer.
+
+    Attributes
+    ----------
+    pose : the simulated pose
+    parameters : (5,) x_s, z_s (mm), yaw, pitch (deg), depth (mm)
+    targets_final : (k, 3) mm, displaced targets
+    error_mm : sum of target distances to the inserted segment
+    fitted_point, fitted_direction : (3,), the line fitted to the displaced targets
+    next_parameters : (5,) parameters proposed from this simulation
+    change : (5,) next_parameters - parameters
+    relative_change : ||change|| / ||next_parameters|| (the paper's criterion)
+    """
+
+    pose: NeedlePose
+    parameters: Array
+    targets_final: Array
+    error_mm: float
+    fitted_point: Array
+    fitted_direction: Array
+    next_parameters: Array
+    change: Array
+    relative_change: float
+
+
+@dataclass
+class PlanResult:
+    """Outcome of the optimizer: the full history and the final plan (the last simulated pose)."""
+
+    converged: bool
+    iterations: list[PlanIteration]
+    targets_initial: Array
+    stop_reason: str
+    extra: dict[str, object] = field(default_factory=dict)
+
+    @property
+    def final(self) -> PlanIteration:
+        """The last simulated iteration (the plan)."""
+        return self.iterations[-1]
+
+    @property
+    def best(self) -> PlanIteration:
+        """The simulated iteration with the smallest error."""
+        return min(self.iterations, key=lambda it: it.error_mm)
+
+    @property
+    def errors_mm(self) -> list[float]:
+        """Error of each simulation, mm."""
+        return [it.error_mm for it in self.iterations]
+
+
+def target_error(pose: NeedlePose, displaced: Array) -> float:
+    """Sum over targets of the distance to the inserted needle segment, mm."""
+    return float(pose.distance_to_segment(displaced).sum())
+
+
+def optimize_insertion(
+    simulate: Callable[[NeedlePose], ArrayLike],
+    targets: ArrayLike,
+    plane: FrontPlane,
+    *,
+    tolerance_rel: float = 0.01,
+    max_iterations: int = 10,
+    min_step_mm: float = 0.1,
+    min_step_deg: float = 0.1,
+    start: NeedlePose | None = None,
+    callback: Callable[[PlanIteration], None] | None = None,
+) -> PlanResult:
+    """Run the paper's optimizer.
+
+    Parameters
+    ----------
+    simulate : callable
+        ``simulate(pose) -> displaced targets (k, 3) mm`` (the tissue model).
+    targets : (k, 3) mm
+        Targets in undeformed coordinates.
+    plane : FrontPlane
+        The insertion surface.
+    tolerance_rel, min_step_mm, min_step_deg : the stop rule (module docstring)
+    max_iterations : simulations at most
+    start : optional first pose (default: step 1 of the paper)
+    callback : called with each PlanIteration
+
+    Returns
+    -------
+    PlanResult
+    """
+    t0 = np.asarray(targets, dtype=np.float64).reshape(-1, 3)
+    if t0.shape[0] < 2:
+        raise ValueError("the optimizer needs at least two targets to fit a line")
+    pose = start or initial_pose(t0, plane)
+    history: list[PlanIteration] = []
+    converged = False
+    reason = "iteration limit"
+    for k in range(max_iterations):
+        displaced = np.asarray(simulate(pose), dtype=np.float64).reshape(t0.shape)
+        params = pose_parameters(pose, plane)
+        point, direction = fit_line(displaced, into=-plane.normal)
+        proposal = pose_from_line(point, direction, displaced, plane)
+        nxt = pose_parameters(proposal, plane)
+        change = nxt - params
+        it = PlanIteration(
+            pose=pose,
+            parameters=params,
+            targets_final=displaced,
+            error_mm=target_error(pose, displaced),
+            fitted_point=point,
+            fitted_direction=direction,
+            next_parameters=nxt,
+            change=change,
+            relative_change=float(np.linalg.norm(change) / max(np.linalg.norm(nxt), 1e-300)),
+        )
+        history.append(it)
+        log.debug("iteration %d: error %.3f mm, change %s", k + 1, it.error_mm, change)
+        if callback is not None:
+            callback(it)
+        if parameters_converged(params, nxt, tolerance_rel, min_step_mm, min_step_deg):
+            converged = True
+            reason = "parameters changed less than the tolerance"
+            break
+        pose = proposal
+    return PlanResult(converged, history, t0, reason)
