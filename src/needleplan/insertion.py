@@ -94,7 +94,7 @@ class InsertionSettings:
     """
 
     step_mm: float = 1.0
-    newton: NewtonOptions = field(default_factory=lambda: NewtonOptions(rtol=1e-8, dtol=1e-5))
+    newton: NewtonOptions = field(default_factory=lambda: NewtonOptions(rtol=1e-6, dtol=1e-5))
     max_state_iterations: int = 12
     pickup_radius: float = 0.75
     length_cap: float = 1.0

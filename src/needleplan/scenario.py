@@ -253,7 +253,7 @@ class SimulationConfig(_Model):
     """Numerical settings."""
 
     step_mm: Annotated[float, Field(gt=0, le=20, allow_inf_nan=False)] = 1.0
-    newton_rtol: Annotated[float, Field(gt=0, lt=1)] = 1e-8
+    newton_rtol: Annotated[float, Field(gt=0, lt=1)] = 1e-6
     newton_max_iterations: Annotated[int, Field(ge=1, le=200)] = 25
     max_state_iterations: Annotated[int, Field(ge=1, le=200)] = 12
     pickup_radius_elements: PositiveFloat = 0.75

@@ -6,7 +6,8 @@ values and the external forces linearly from their values at the start state to 
 ones; a failed increment is halved (cut-back) and retried from the last converged state.
 
 Convergence of an increment: ``||r_free|| <= rtol * max(||f_int||, ||f_ext||) + atol + r_eps``
-and ``||du|| <= dtol * ||u|| + 1e-9 L`` (L the body size; the increment test is skipped for
+and ``||du_next|| <= dtol * ||u|| + 1e-9 L``, with the next increment estimated from the
+last one times the residual reduction it achieved (L the body size; the test is skipped for
 linear materials and for residuals at round-off level), where
 ``r_eps`` is the round-off level of the residual (1e3 machine epsilons of the forces a unit strain
 produces), so that stress-free states such as rigid motions converge.
@@ -129,6 +130,7 @@ class _Increment:
         if cache is None:
             cache = self.asm.force_and_tangent(u)
         dnorm = np.inf
+        r_last = np.inf  # residual before the last increment
         r0 = None
         for it in range(opt.max_iterations + 1):
             f_int, K = cache
@@ -143,7 +145,10 @@ class _Increment:
                 1.0 + float(np.abs(v_target).max(initial=0.0))
             )
             if it > 0 and closed and rnorm <= tol:
-                small_step = dnorm <= opt.dtol * float(np.linalg.norm(u)) + 1e-9 * self.size
+                # size of the next increment, estimated from the last one and the residual ratio
+                # (quadratic convergence makes it negligible once the residual has collapsed)
+                d_next = dnorm * min(1.0, rnorm / r_last) if np.isfinite(r_last) else dnorm
+                small_step = d_next <= opt.dtol * float(np.linalg.norm(u)) + 1e-9 * self.size
                 if not nonlinear or small_step or rnorm <= 10 * self.roundoff:
                     return u, cache
             if not np.isfinite(rnorm) or (r0 is not None and rnorm > 1e10 * max(r0, ref)):
@@ -180,6 +185,7 @@ class _Increment:
                 )
             u, cache, alpha = self._line_search(u, d, f_ext, rnorm if closed else None)
             dnorm = alpha * float(np.linalg.norm(d))
+            r_last = rnorm if closed else np.inf
         raise AssertionError("unreachable")  # pragma: no cover
 
     def _line_search(
