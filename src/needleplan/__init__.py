@@ -3,7 +3,7 @@
 Units everywhere: millimetres (mm), newtons (N), megapascals (MPa = N/mm^2).
 """
 
-from needleplan.api import simulate
+from needleplan.api import plan, simulate
 from needleplan.errors import (
     ConvergenceError,
     ElementInversionError,
@@ -35,6 +35,7 @@ __all__ = [
     "NodalConstraints",
     "StaticResult",
     "TetMesh",
+    "plan",
     "simulate",
     "solve_static",
     "__version__",

@@ -6,6 +6,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 from needleplan.insertion import InsertionResult, StepRecord, simulate_insertion
+from needleplan.needle.pose import NeedlePose
+from needleplan.planning.linefit import FrontPlane, PlanIteration, PlanResult, optimize_insertion
 from needleplan.scenario import Problem, Scenario
 
 
@@ -24,5 +26,46 @@ def simulate(
     problem = sc.build(Path(base_dir) if base_dir else None, keep_frames=keep_frames)
     result = simulate_insertion(
         problem.tissue, problem.pose, problem.law, problem.targets, problem.settings, progress
+    )
+    return result, problem
+
+
+def front_plane(problem: Problem, scenario: Scenario) -> FrontPlane:
+    """The insertion surface: y = ``optimizer.front_y_mm``, or the mesh's largest y."""
+    y = scenario.optimizer.front_y_mm
+    if y is None:
+        y = float(problem.tissue.mesh.nodes[:, 1].max())
+    return FrontPlane.y_plane(y)
+
+
+def plan(
+    scenario: Scenario | None = None,
+    *,
+    base_dir: str | Path | None = None,
+    callback: Callable[[PlanIteration], None] | None = None,
+    progress: Callable[[StepRecord], None] | None = None,
+) -> tuple[PlanResult, Problem]:
+    """Optimize insertion point, heading and depth for the scenario's targets (paper, sec. IV).
+
+    The scenario's needle pose is ignored: the optimizer starts on the undeformed target line.
+    """
+    sc = scenario or Scenario.default()
+    problem = sc.build(Path(base_dir) if base_dir else None)
+
+    def simulate(pose: NeedlePose):
+        return simulate_insertion(
+            problem.tissue, pose, problem.law, problem.targets, problem.settings, progress
+        ).targets_final
+
+    opt = sc.optimizer
+    result = optimize_insertion(
+        simulate,
+        problem.targets,
+        front_plane(problem, sc),
+        tolerance_rel=opt.tolerance_rel,
+        max_iterations=opt.max_iterations,
+        min_step_mm=opt.min_step_mm,
+        min_step_deg=opt.min_step_deg,
+        callback=callback,
     )
     return result, problem

@@ -135,13 +135,250 @@ def simulate(
     out.print(f"Outputs in {out_dir}/ (open insertion.pvd in ParaView)")
 
 
+def _plan_dict(result, problem) -> dict:
+    from needleplan.planning.linefit import PARAMETER_NAMES
+
+    def it_dict(it):
+        return {
+            "insertion_point": it.pose.insertion_point.tolist(),
+            "direction": it.pose.direction.tolist(),
+            "yaw_deg": it.pose.yaw_deg,
+            "pitch_deg": it.pose.pitch_deg,
+            "depth_mm": it.pose.depth_mm,
+            "error_mm": it.error_mm,
+            "target_errors_mm": it.pose.distance_to_segment(it.targets_final).tolist(),
+            "targets_final": it.targets_final.tolist(),
+            "tip": it.pose.tip.tolist(),
+            "fitted_point": it.fitted_point.tolist(),
+            "fitted_direction": it.fitted_direction.tolist(),
+            "parameters": dict(zip(PARAMETER_NAMES, it.parameters.tolist(), strict=True)),
+            "change": dict(zip(PARAMETER_NAMES, it.change.tolist(), strict=True)),
+            "relative_change": it.relative_change,
+        }
+
+    final = result.final
+    return {
+        "converged": result.converged,
+        "stop_reason": result.stop_reason,
+        "targets_initial": result.targets_initial.tolist(),
+        "iterations": [it_dict(it) for it in result.iterations],
+        "plan": {**final.pose.to_dict(), "error_mm": final.error_mm},
+        "first_error_mm": result.iterations[0].error_mm,
+        "last_error_mm": final.error_mm,
+    }
+
+
+def _print_plan(data: dict) -> None:
+    from rich.table import Table
+
+    table = Table(title="Optimizer iterations")
+    for col in ("iter", "x_s mm", "z_s mm", "yaw deg", "pitch deg", "depth mm", "error mm"):
+        table.add_column(col, justify="right")
+    for k, it in enumerate(data["iterations"], 1):
+        p = it["insertion_point"]
+        table.add_row(
+            str(k),
+            f"{p[0]:.2f}",
+            f"{p[2]:.2f}",
+            f"{it['yaw_deg']:.2f}",
+            f"{it['pitch_deg']:.2f}",
+            f"{it['depth_mm']:.2f}",
+            f"{it['error_mm']:.2f}",
+        )
+    out.print(table)
+    plan = data["plan"]
+    p = plan["insertion_point"]
+    out.print(
+        f"{'Converged' if data['converged'] else 'NOT converged'} after "
+        f"{len(data['iterations'])} simulations: insert at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) "
+        f"mm, yaw {plan['yaw_deg']:.2f} deg, pitch {plan['pitch_deg']:.2f} deg, depth "
+        f"{plan['depth_mm']:.2f} mm; error {data['first_error_mm']:.2f} -> "
+        f"{data['last_error_mm']:.2f} mm"
+    )
+
+
+@app.command()
+def optimize(
+    scenario: ScenarioArg = None,
+    out_dir: OutOpt = Path("needleplan-plan"),
+    overrides: SetOpt = None,
+    quiet: QuietOpt = False,
+) -> None:
+    """Optimize insertion point, heading and depth (the paper's method); write plan.json."""
+    from needleplan.api import plan as run_plan
+    from needleplan.output.figures import plot_error_history, plot_iterations_3d
+    from needleplan.output.jsonio import write_json
+    from needleplan.output.staging import staged_directory
+
+    with _user_errors():
+        sc = _load(scenario, overrides)
+        t0 = time.perf_counter()
+        status = console.status("optimizing", spinner="dots") if not quiet else None
+        count = {"n": 0}
+
+        def on_iteration(it) -> None:
+            count["n"] += 1
+            if not quiet:
+                console.print(
+                    f"  simulation {count['n']}: error {it.error_mm:.2f} mm "
+                    f"(yaw {it.pose.yaw_deg:.2f} deg, pitch {it.pose.pitch_deg:.2f} deg, "
+                    f"depth {it.pose.depth_mm:.2f} mm)",
+                    highlight=False,
+                )
+
+        def on_step(rec) -> None:
+            if status is not None:
+                status.update(
+                    f"simulation {count['n'] + 1}: depth {rec.depth_mm:5.1f} mm, "
+                    f"force {rec.axial_force_N:5.2f} N"
+                )
+
+        if status is not None:
+            with status:
+                result, problem = run_plan(
+                    sc,
+                    base_dir=scenario.parent if scenario else None,
+                    callback=on_iteration,
+                    progress=on_step,
+                )
+        else:
+            result, problem = run_plan(sc, base_dir=scenario.parent if scenario else None)
+        data = _plan_dict(result, problem)
+        data["wall_time_s"] = time.perf_counter() - t0
+        data["scenario"] = sc.model_dump(mode="json")
+        with staged_directory(out_dir) as stage:
+            write_json(stage / "plan.json", data)
+            plot_iterations_3d(
+                data["iterations"],
+                stage / "plan_iterations.png",
+                targets_initial=result.targets_initial,
+                equal_aspect=False,
+                title="Targets, needle and fitted line per iteration",
+            )
+            plot_error_history(
+                {"plan": [it["error_mm"] for it in data["iterations"]]},
+                stage / "plan_error.png",
+                log_y=True,
+            )
+    _print_plan(data)
+    out.print(f"Wall time {data['wall_time_s']:.1f} s. Outputs in {out_dir}/")
+
+
+@app.command()
+def reproduce(
+    out_dir: OutOpt = Path("needleplan-reproduce"),
+    overrides: SetOpt = None,
+    sets: Annotated[str, typer.Option(help="Target sets to run, e.g. 1,5,9.")] = "1-9",
+    baseline_sets: Annotated[
+        str, typer.Option(help="Sets for the Nelder-Mead comparison ('' for none).")
+    ] = "1,5,9",
+    max_evaluations: Annotated[int, typer.Option(help="Nelder-Mead simulation budget.")] = 40,
+    linear: Annotated[bool, typer.Option(help="Compare with the linear tissue model.")] = True,
+    workers: Annotated[
+        int | None, typer.Option(help="Parallel processes (default: cores).")
+    ] = None,
+    quiet: QuietOpt = False,
+) -> None:
+    """Reproduce the paper's experiment: nine target sets, Tables II-III, figures, comparisons."""
+    from needleplan.experiments.reproduce import (
+        build_tasks,
+        run_reproduction,
+        table2_markdown,
+        write_report,
+    )
+    from needleplan.output.staging import staged_directory
+
+    def parse(text: str) -> list[int]:
+        out_sets: list[int] = []
+        for part in filter(None, (p.strip() for p in text.split(","))):
+            if "-" in part:
+                a, b = part.split("-", 1)
+                out_sets += list(range(int(a), int(b) + 1))
+            else:
+                out_sets.append(int(part))
+        return out_sets
+
+    with _user_errors():
+        sc = _load(None, overrides)
+        try:
+            set_list, base_list = parse(sets), parse(baseline_sets)
+        except ValueError:
+            raise ValueError(
+                f"--sets/--baseline-sets: expected numbers like 1,5,9 or 1-9, "
+                f"got {sets!r} / {baseline_sets!r}"
+            ) from None
+        n_tasks = len(build_tasks(sc, set_list, base_list, linear, max_evaluations))
+        prog = (
+            None
+            if quiet
+            else Progress(
+                TextColumn("[bold]{task.description:<24}"),
+                TextColumn("{task.fields[info]}"),
+                console=console,
+            )
+        )
+        rows: dict[tuple[int, str], int] = {}
+
+        def report(msg: dict) -> None:
+            if prog is None:
+                return
+            key = (msg["set"], msg["method"])
+            if key not in rows:
+                rows[key] = prog.add_task(f"set {msg['set']} {msg['method']}", total=None, info="")
+            if "iteration" in msg:
+                info = f"iteration {msg['iteration']}: error {msg['error_mm']:.2f} mm"
+            else:
+                info = f"simulation {msg['evaluation']}: best error {msg['error_mm']:.2f} mm"
+            prog.update(rows[key], info=info)
+
+        console.print(f"Running {n_tasks} tasks on {workers or 'all'} cores ...")
+        if prog is not None:
+            with prog:
+                data = run_reproduction(
+                    sc,
+                    sets=set_list,
+                    baseline_sets=base_list,
+                    compare_linear=linear,
+                    max_evaluations=max_evaluations,
+                    workers=workers,
+                    progress=report,
+                )
+        else:
+            data = run_reproduction(
+                sc,
+                sets=set_list,
+                baseline_sets=base_list,
+                compare_linear=linear,
+                max_evaluations=max_evaluations,
+                workers=workers,
+            )
+        with staged_directory(out_dir) as stage:
+            write_report(data, stage)
+    out.print("Table II (ours beside the paper's):")
+    out.print(table2_markdown(data), markup=False, highlight=False)
+    out.print(
+        f"Wall time {data['wall_time_s']:.0f} s. Report in {out_dir}/ "
+        "(reproduce.json, table2.md, table3.md, comparison.md, figures)"
+    )
+
+
 @app.command()
 def demo(
     out_dir: OutOpt = Path("demo-output"),
     quiet: QuietOpt = False,
 ) -> None:
-    """Run the main job on the embedded default scenario (the paper's set 5)."""
-    simulate(None, out_dir, None, quiet)
+    """The main job on the embedded default scenario: plan set 5, then simulate the plan."""
+    optimize(None, out_dir / "plan", None, quiet)
+    plan = json.loads((out_dir / "plan" / "plan.json").read_text())["plan"]
+    p = plan["insertion_point"]
+    needle = [
+        f"needle.insertion_point_mm=[{p[0]!r}, {p[1]!r}, {p[2]!r}]",
+        f"needle.yaw_deg={plan['yaw_deg']!r}",
+        f"needle.pitch_deg={plan['pitch_deg']!r}",
+        f"needle.depth_mm={plan['depth_mm']!r}",
+    ]
+    out.print("Simulating the optimized insertion with full outputs:")
+    simulate(None, out_dir / "insertion", needle, quiet)
 
 
 @app.command()

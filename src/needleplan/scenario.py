@@ -225,8 +225,8 @@ class NeedleConfig(_Model):
 class InteractionConfig(_Model):
     """Stick-slip friction and tip forces (per unit needle length where it says N_per_mm)."""
 
-    static_friction_N_per_mm: NonNegFloat = 0.3
-    kinetic_friction_N_per_mm: NonNegFloat = 0.18
+    static_friction_N_per_mm: NonNegFloat = 0.4
+    kinetic_friction_N_per_mm: NonNegFloat = 0.24
     puncture_force_N: NonNegFloat = 1.0
     cutting_force_N: NonNegFloat = 0.5
 
@@ -305,6 +305,7 @@ class OptimizerConfig(_Model):
     max_iterations: Annotated[int, Field(ge=1, le=100)] = 10
     min_step_mm: NonNegFloat = 0.1
     min_step_deg: NonNegFloat = 0.1
+    front_y_mm: float | None = None  # insertion surface y = front_y_mm (default: the mesh's max y)
 
 
 class OutputConfig(_Model):

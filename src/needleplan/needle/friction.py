@@ -46,8 +46,8 @@ class StickSlipLaw:
     cutting_N : axial force at which the tip cuts past a tissue node inside, N
     """
 
-    static_N_per_mm: float = 0.3
-    kinetic_N_per_mm: float = 0.18
+    static_N_per_mm: float = 0.4
+    kinetic_N_per_mm: float = 0.24
     puncture_N: float = 1.0
     cutting_N: float = 0.5
 

@@ -23,6 +23,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Ellipse
+from matplotlib.ticker import ScalarFormatter
 from numpy.typing import ArrayLike, NDArray
 
 logger = logging.getLogger(__name__)
@@ -31,6 +32,7 @@ __all__ = [
     "plot_error_history",
     "plot_force_depth",
     "plot_iterations_3d",
+    "plot_iterations_projections",
     "plot_target_grid",
 ]
 
@@ -270,7 +272,119 @@ def plot_error_history(
     return _save(fig, path)
 
 
-# ------------------------------------------------------------------------- 3D iteration panels
+# ------------------------------------------------------------------------- iteration panels
+_MIN_HALF_SPAN_MM = 2.0  # an axis whose data span is below 4 mm is shown as centre +- 2 mm
+_MARGIN = 0.05  # relative padding of an axis beyond its data
+
+
+def _axis_limits(
+    data_min: ArrayLike,
+    data_max: ArrayLike,
+    pad: ArrayLike | None = None,
+    min_half_span: float = _MIN_HALF_SPAN_MM,
+) -> NDArray[np.float64]:
+    """Axis limits around data spans, never narrower than ``2 * min_half_span``.
+
+    Each axis is shown as ``centre -+ max(min_half_span, span / 2 + pad)`` with ``centre``
+    the middle of the data: a wide axis gets ``pad`` beyond its data on both sides, while a
+    (nearly) degenerate axis, e.g. all x equal up to round-off, is widened symmetrically so
+    that its ticks are readable.
+
+    Parameters
+    ----------
+    data_min, data_max : array_like, shape (n,)
+        Smallest and largest data value of each axis, mm.
+    pad : array_like, shape (n,) or scalar, optional
+        Padding beyond the data, mm; default 5 % of each axis' span.
+    min_half_span : float, default 2.0
+        Smallest half-width of the limits, mm.
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, 2)
+        ``(low, high)`` limits of each axis.
+    """
+    lo = np.atleast_1d(np.asarray(data_min, dtype=np.float64))
+    hi = np.atleast_1d(np.asarray(data_max, dtype=np.float64))
+    span = hi - lo
+    p = _MARGIN * span if pad is None else np.broadcast_to(np.asarray(pad, np.float64), lo.shape)
+    centre = 0.5 * (lo + hi)
+    half = np.maximum(min_half_span, 0.5 * span + p)
+    return np.stack([centre - half, centre + half], axis=-1)
+
+
+def _plain_ticks(*axes: Any) -> None:
+    """Plain tick labels (no offset, no scientific notation) on the given matplotlib axes."""
+    for axis in axes:
+        fmt = ScalarFormatter(useOffset=False)
+        fmt.set_scientific(False)
+        axis.set_major_formatter(fmt)
+
+
+def _panel_label(i: int) -> str:
+    """Sub-figure letter of panel ``i`` (0-based): a, b, ..., z, aa, ab, ..."""
+    label = ""
+    n = i + 1
+    while n > 0:
+        n, r = divmod(n - 1, 26)
+        label = chr(ord("a") + r) + label
+    return label
+
+
+def _panel_title(i: int, error_mm: float | None) -> str:
+    """``"(a) simulation 1: error 7.81 mm"`` for panel ``i`` (0-based)."""
+    text = f"({_panel_label(i)}) simulation {i + 1}"
+    if error_mm is not None:
+        text += f": error {error_mm:.2f} mm"
+    return text
+
+
+class _Panel:
+    """Validated data of one planning iteration (mm)."""
+
+    __slots__ = ("error_mm", "fitted_direction", "fitted_point", "insertion_point", "targets", "tip")
+
+    def __init__(self, i: int, it: Mapping[str, Any]) -> None:
+        if not isinstance(it, Mapping):
+            raise ValueError(f"iteration {i}: expected a mapping, got {type(it).__name__}")
+        for key in ("insertion_point", "tip", "targets_final"):
+            if key not in it:
+                raise ValueError(f"iteration {i}: missing key {key!r}")
+        self.insertion_point = _point(it["insertion_point"], f"iteration {i}: insertion_point")
+        self.tip = _point(it["tip"], f"iteration {i}: tip")
+        self.targets = _points(it["targets_final"], f"iteration {i}: targets_final")
+        self.fitted_point: NDArray[np.float64] | None = None
+        self.fitted_direction: NDArray[np.float64] | None = None
+        if it.get("fitted_point") is not None and it.get("fitted_direction") is not None:
+            fp = _point(it["fitted_point"], f"iteration {i}: fitted_point")
+            fd = _point(it["fitted_direction"], f"iteration {i}: fitted_direction")
+            norm = float(np.linalg.norm(fd))
+            if norm == 0.0:
+                raise ValueError(f"iteration {i}: fitted_direction is the zero vector")
+            self.fitted_point, self.fitted_direction = fp, fd / norm
+        self.error_mm: float | None = None
+        if it.get("error_mm") is not None:
+            try:
+                self.error_mm = float(it["error_mm"])
+            except (TypeError, ValueError) as exc:
+                raise ValueError(
+                    f"iteration {i}: error_mm must be a number, got {it['error_mm']!r}"
+                ) from exc
+
+    def core_points(self) -> NDArray[np.float64]:
+        """Targets, insertion point and tip, shape (k + 2, 3)."""
+        return np.vstack([self.targets, self.insertion_point, self.tip])
+
+
+def _parse_iterations(
+    iterations: Sequence[Mapping[str, Any]], targets_initial: ArrayLike
+) -> tuple[list[_Panel], NDArray[np.float64]]:
+    if not iterations:
+        raise ValueError("iterations is empty: nothing to plot")
+    initial = _points(targets_initial, "targets_initial")
+    return [_Panel(i, it) for i, it in enumerate(iterations)], initial
+
+
 def _line_extent(
     p0: NDArray[np.float64], d: NDArray[np.float64], pts: NDArray[np.float64], pad: float
 ) -> NDArray[np.float64]:
@@ -289,15 +403,19 @@ def plot_iterations_3d(
 
     Each panel shows the displaced targets (filled markers), the needle segment from the
     insertion point to the tip (solid), the line fitted to the displaced targets (dotted),
-    and the initial (undeformed) target positions (crosses). All panels share the same axis
-    limits (mm), by default with equal scale on x, y and z.
+    and the initial (undeformed) target positions (crosses). Panels are titled
+    ``"(a) simulation 1: error 7.81 mm"``, ``"(b) simulation 2: ..."`` (the error only when the
+    iteration has ``"error_mm"``). All panels share the same axis limits (mm), by default with
+    equal scale on x, y and z; an axis whose data span less than 4 mm (e.g. all x equal, the
+    needle in a sagittal plane) is shown as its centre +- 2 mm, with plain tick labels.
 
     Parameters
     ----------
     iterations : sequence of mapping
         One mapping per iteration with keys ``"insertion_point"`` (3,), ``"tip"`` (3,),
-        ``"targets_final"`` (k, 3) and optionally ``"fitted_point"`` (3,) and
-        ``"fitted_direction"`` (3,) (all mm; both fitted keys are needed to draw the line).
+        ``"targets_final"`` (k, 3) and optionally ``"fitted_point"`` (3,),
+        ``"fitted_direction"`` (3,) (all mm; both fitted keys are needed to draw the line) and
+        ``"error_mm"`` (number, shown in the panel title). Other keys are ignored.
     path : str or path-like
         Output PNG file.
     targets_initial : array_like, shape (k, 3)
@@ -307,7 +425,8 @@ def plot_iterations_3d(
     equal_aspect : bool, default True
         Equal scale on the three axes. With a long, thin scene (needle along y, millimetre
         displacements across it) the transverse displacements are hard to see then; False
-        draws a cube-shaped box instead (axes scaled independently).
+        draws a cube-shaped box instead (axes scaled independently). See also
+        :func:`plot_iterations_projections`, which shows them more clearly.
 
     Returns
     -------
@@ -318,81 +437,170 @@ def plot_iterations_3d(
     ------
     ValueError
         If ``iterations`` is empty, a required key is missing, or an array has the wrong shape
-        or non-finite values (the message names the iteration and key).
+        or non-finite values, or ``error_mm`` is not a number (the message names the iteration
+        and key).
     """
-    if not iterations:
-        raise ValueError("iterations is empty: nothing to plot")
-    initial = _points(targets_initial, "targets_initial")
-    panels: list[dict[str, NDArray[np.float64] | None]] = []
-    for i, it in enumerate(iterations):
-        for key in ("insertion_point", "tip", "targets_final"):
-            if key not in it:
-                raise ValueError(f"iteration {i}: missing key {key!r}")
-        entry: dict[str, NDArray[np.float64] | None] = {
-            "insertion_point": _point(it["insertion_point"], f"iteration {i}: insertion_point"),
-            "tip": _point(it["tip"], f"iteration {i}: tip"),
-            "targets_final": _points(it["targets_final"], f"iteration {i}: targets_final"),
-            "fitted_point": None,
-            "fitted_direction": None,
-        }
-        if it.get("fitted_point") is not None and it.get("fitted_direction") is not None:
-            fp = _point(it["fitted_point"], f"iteration {i}: fitted_point")
-            fd = _point(it["fitted_direction"], f"iteration {i}: fitted_direction")
-            norm = float(np.linalg.norm(fd))
-            if norm == 0.0:
-                raise ValueError(f"iteration {i}: fitted_direction is the zero vector")
-            entry["fitted_point"], entry["fitted_direction"] = fp, fd / norm
-        panels.append(entry)
+    panels, initial = _parse_iterations(iterations, targets_initial)
 
     # Common bounding box of everything drawn except the fitted lines (computed below).
-    core = [initial]
-    for e in panels:
-        core += [e["targets_final"], e["insertion_point"][None], e["tip"][None]]  # type: ignore[index]
-    allpts = np.vstack(core)
-    span = float(np.max(allpts.max(axis=0) - allpts.min(axis=0)))
-    pad = 0.05 * span if span > 0 else 1.0
+    allpts = np.vstack([initial, *(p.core_points() for p in panels)])
+    dmin, dmax = allpts.min(axis=0), allpts.max(axis=0)
+    span = float(np.max(dmax - dmin))
+    pad = _MARGIN * span if span > 0 else 1.0
     lines: list[NDArray[np.float64] | None] = []
-    for e in panels:
-        fp, fd = e["fitted_point"], e["fitted_direction"]
-        if fp is None or fd is None:
+    for p in panels:
+        if p.fitted_point is None or p.fitted_direction is None:
             lines.append(None)
             continue
-        pts = np.vstack([e["targets_final"], initial])  # type: ignore[list-item]
-        lines.append(_line_extent(fp, fd, pts, pad))
-    lo = allpts.min(axis=0) - pad
-    hi = allpts.max(axis=0) + pad
-    if not equal_aspect:  # pad each axis by its own range so flat directions stay visible
-        own = allpts.max(axis=0) - allpts.min(axis=0)
-        own_pad = np.where(own > 0, 0.05 * own, pad)
-        lo, hi = allpts.min(axis=0) - own_pad, allpts.max(axis=0) + own_pad
-    ranges = hi - lo if equal_aspect else np.ones(3)
+        pts = np.vstack([p.targets, initial])
+        lines.append(_line_extent(p.fitted_point, p.fitted_direction, pts, pad))
+    # equal scale: the same absolute padding on every axis; otherwise each axis is padded by
+    # its own span so that flat directions stay visible. Degenerate axes get +- 2 mm.
+    limits = _axis_limits(dmin, dmax, pad=pad if equal_aspect else None)
+    ranges = limits[:, 1] - limits[:, 0] if equal_aspect else np.ones(3)
 
     n = len(panels)
     ncols = min(n, 3)
     nrows = math.ceil(n / ncols)
     fig = _new_figure((4.6 * ncols, 4.4 * nrows + (0.4 if title else 0.0)))
-    for i, (e, line) in enumerate(zip(panels, lines, strict=True)):
+    for i, (p, line) in enumerate(zip(panels, lines, strict=True)):
         ax = fig.add_subplot(nrows, ncols, i + 1, projection="3d")
-        tf = e["targets_final"]
-        ip, tip = e["insertion_point"], e["tip"]
-        assert tf is not None and ip is not None and tip is not None
         ax.scatter(*initial.T, marker="x", color="0.4", s=25, label="initial targets")
-        ax.scatter(*tf.T, marker="o", color="C3", s=25, depthshade=False, label="targets")
-        ax.plot(*np.vstack([ip, tip]).T, "-", color="k", lw=2.0, label="needle")
-        ax.scatter(*tip, marker="^", color="k", s=20)
+        ax.scatter(*p.targets.T, marker="o", color="C3", s=25, depthshade=False, label="targets")
+        ax.plot(*np.vstack([p.insertion_point, p.tip]).T, "-", color="k", lw=2.0, label="needle")
+        ax.scatter(*p.tip, marker="^", color="k", s=20)
         if line is not None:
             ax.plot(*line.T, ":", color="C0", lw=1.5, label="fitted line")
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
-        ax.set_zlim(lo[2], hi[2])
+        ax.set_xlim(*limits[0])
+        ax.set_ylim(*limits[1])
+        ax.set_zlim(*limits[2])
+        _plain_ticks(ax.xaxis, ax.yaxis, ax.zaxis)
         ax.set_box_aspect(tuple(float(r) for r in ranges), zoom=0.9)
         ax.set_xlabel("x (mm)")
         ax.set_ylabel("y (mm)")
         ax.set_zlabel("z (mm)")
-        ax.set_title(f"iteration {i}")
+        ax.set_title(_panel_title(i, p.error_mm))
         if i == 0:
             ax.legend(loc="upper left", fontsize="x-small")
     fig.subplots_adjust(left=0.0, right=0.95, bottom=0.02, top=0.9 if title else 0.95)
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
+def _line_across_y(
+    p0: NDArray[np.float64], d: NDArray[np.float64], y_lo: float, y_hi: float
+) -> NDArray[np.float64]:
+    """End points of the line ``p0 + t d`` where it crosses ``y = y_lo`` and ``y = y_hi``.
+
+    A line nearly perpendicular to y (``|d_y| < 0.1``, unit ``d``) is drawn instead over the
+    projections of ``y_lo`` and ``y_hi`` on it, so that it never runs off to infinity.
+    """
+    if abs(d[1]) >= 0.1:
+        t = (np.array([y_lo, y_hi]) - p0[1]) / d[1]
+    else:
+        t = np.array([-0.5, 0.5]) * (y_hi - y_lo)
+    return p0 + t[:, None] * d
+
+
+def plot_iterations_projections(
+    iterations: Sequence[Mapping[str, Any]],
+    path: str | os.PathLike[str],
+    targets_initial: ArrayLike,
+    title: str | None = None,
+) -> Path:
+    """Draw the side and top views of every planning iteration (one column per iteration).
+
+    Top row: side view (y horizontal, z vertical); bottom row: top view (y horizontal,
+    x vertical). Each panel shows the initial targets (grey crosses), the displaced targets
+    (red dots), the needle segment from the insertion point to the tip (black line, the tip
+    marked by a triangle) and the line fitted to the displaced targets (dotted blue), drawn
+    across the y range of the targets plus a margin. The lateral axes (z, x) are scaled
+    independently of y so that millimetre deviations are visible; an axis whose data span
+    less than 4 mm is shown as its centre +- 2 mm. All columns share the same limits, so the
+    iterations compare directly. Columns are titled ``"(a) simulation 1: error 7.81 mm"``,
+    ... (the error only when the iteration has ``"error_mm"``).
+
+    Parameters
+    ----------
+    iterations : sequence of mapping
+        One mapping per iteration with keys ``"insertion_point"`` (3,), ``"tip"`` (3,),
+        ``"targets_final"`` (k, 3) and optionally ``"fitted_point"`` (3,),
+        ``"fitted_direction"`` (3,) (all mm; both fitted keys are needed to draw the line) and
+        ``"error_mm"`` (number, shown in the column title). Other keys are ignored.
+    path : str or path-like
+        Output PNG file.
+    targets_initial : array_like, shape (k, 3)
+        Initial target positions, mm.
+    title : str, optional
+        Figure title.
+
+    Returns
+    -------
+    pathlib.Path
+        The path written.
+
+    Raises
+    ------
+    ValueError
+        If ``iterations`` is empty, a required key is missing, or an array has the wrong shape
+        or non-finite values, or ``error_mm`` is not a number (the message names the iteration
+        and key).
+    """
+    panels, initial = _parse_iterations(iterations, targets_initial)
+
+    lines: list[NDArray[np.float64] | None] = []
+    for p in panels:
+        if p.fitted_point is None or p.fitted_direction is None:
+            lines.append(None)
+            continue
+        ty = np.concatenate([p.targets[:, 1], initial[:, 1]])
+        margin = max(0.1 * float(np.ptp(ty)), 2.0)
+        lines.append(
+            _line_across_y(
+                p.fitted_point, p.fitted_direction, ty.min() - margin, ty.max() + margin
+            )
+        )
+    allpts = np.vstack(
+        [initial, *(p.core_points() for p in panels), *(ln for ln in lines if ln is not None)]
+    )
+    limits = _axis_limits(allpts.min(axis=0), allpts.max(axis=0))
+
+    n = len(panels)
+    fig = Figure(
+        figsize=(max(3.4 * n, 5.0), 6.0 + (0.3 if title else 0.0)), dpi=_DPI, layout="constrained"
+    )
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(2, n, sharex="all", sharey="row", squeeze=False)
+    views = ((2, "side view\nz (mm)"), (0, "top view\nx (mm)"))  # vertical coordinate per row
+    for row, (c, ylabel) in enumerate(views):
+        for col, (p, line) in enumerate(zip(panels, lines, strict=True)):
+            ax = axes[row, col]
+            ax.plot(
+                initial[:, 1], initial[:, c], "x", color="0.4", ms=7, mew=1.5, ls="none",
+                label="initial targets",
+            )  # fmt: skip
+            ax.plot(
+                p.targets[:, 1], p.targets[:, c], "o", color="C3", ms=5, ls="none",
+                label="displaced targets",
+            )  # fmt: skip
+            needle = np.vstack([p.insertion_point, p.tip])
+            ax.plot(needle[:, 1], needle[:, c], "-", color="k", lw=1.8, label="needle")
+            ax.plot([p.tip[1]], [p.tip[c]], "^", color="k", ms=5)
+            if line is not None:
+                ax.plot(line[:, 1], line[:, c], ":", color="C0", lw=1.5, label="fitted line")
+            ax.grid(True, alpha=0.4)
+            _plain_ticks(ax.xaxis, ax.yaxis)
+            if row == 0:
+                ax.set_title(_panel_title(col, p.error_mm), fontsize="medium")
+            else:
+                ax.set_xlabel("y (mm)")
+            if col == 0:
+                ax.set_ylabel(ylabel)
+        axes[row, 0].set_ylim(*limits[c])  # shared along the row
+    axes[0, 0].set_xlim(*limits[1])  # shared by all panels
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize="small")
     if title:
         fig.suptitle(title)
     return _save(fig, path)

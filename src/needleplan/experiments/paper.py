@@ -1,0 +1,231 @@
+"""The paper's experiment: nine target sets (Fig. 5), Tables II and III, and comparisons.
+
+Each task (one target set with one method) is a pure function of picklable inputs, run in a
+process pool with one BLAS thread per worker. Methods:
+
+- ``linefit``: the paper's optimizer on the neo-Hookean tissue (Tables II and III);
+- ``linear``: the same optimizer on the linear-elastic tissue model, whose plan is then
+  evaluated in the neo-Hookean tissue (the paper's argument for the non-linear model);
+- ``nelder-mead``: scipy's derivative-free Nelder-Mead on the same five parameters and the same
+  objective (the error of a simulated insertion), started from the paper's step 1.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from needleplan.insertion import InsertionError, simulate_insertion
+from needleplan.needle.pose import NeedlePose, direction_from_angles
+from needleplan.planning.linefit import (
+    FrontPlane,
+    PlanIteration,
+    initial_pose,
+    optimize_insertion,
+    pose_parameters,
+    target_error,
+)
+from needleplan.scenario import Scenario
+
+log = logging.getLogger(__name__)
+
+#: [paper] Table II: set -> (iterations, first-iteration error mm, last-iteration error mm).
+PAPER_TABLE_II: dict[int, tuple[int, float, float]] = {
+    1: (3, 15.5, 0.6),
+    2: (7, 11.5, 0.9),
+    3: (6, 13.0, 0.4),
+    4: (3, 7.4, 0.7),
+    5: (3, 7.5, 0.8),
+    6: (6, 4.9, 0.7),
+    7: (3, 7.8, 0.3),
+    8: (4, 4.4, 0.7),
+    9: (3, 2.4, 0.4),
+}
+#: [paper] Table III (set 5): optimized insertion point (mm), depth (mm), yaw and pitch (deg).
+PAPER_TABLE_III = {
+    "targets": [[45.0, 15.0, 30.0], [45.0, 25.0, 30.0], [45.0, 35.0, 30.0]],
+    "insertion_point": [43.1, 70.0, 25.9],
+    "depth_mm": 59.0,
+    "yaw_deg": 7.84,
+    "pitch_deg": -2.97,
+}
+#: [choice] the Fig. 5 grid: x in {35, 45, 55}, z in {40, 30, 20} mm, numbered row by row.
+TARGET_DEPTHS_Y_MM = (35.0, 25.0, 15.0)  # [paper] targets at y = 15, 25, 35; proximal first
+
+
+def target_sets() -> dict[int, tuple[float, float]]:
+    """Set number -> (x, z) mm of its target line (parallel to y)."""
+    grid = [(x, z) for z in (40.0, 30.0, 20.0) for x in (35.0, 45.0, 55.0)]
+    return {k + 1: xz for k, xz in enumerate(grid)}
+
+
+def set_targets(set_id: int) -> np.ndarray:
+    """Targets (3, 3) mm of a set, proximal first (the last is the distal target)."""
+    x, z = target_sets()[set_id]
+    return np.array([[x, y, z] for y in TARGET_DEPTHS_Y_MM])
+
+
+@dataclass(frozen=True)
+class Task:
+    """One unit of work: a target set, a method, and the scenario (as a dict)."""
+
+    set_id: int
+    method: str  # "linefit" | "linear" | "nelder-mead"
+    scenario: dict[str, Any]
+    max_evaluations: int = 40
+
+
+def _front(sc: Scenario) -> FrontPlane:
+    if sc.mesh.kind == "phantom":
+        return FrontPlane.y_plane(sc.mesh.size_mm[1])
+    raise ValueError("the paper's experiment needs the phantom mesh (front face y = y_max)")
+
+
+def _simulator(sc: Scenario, targets: np.ndarray, model: str | None = None) -> Callable:
+    if model is not None:
+        sc = sc.model_copy(update={"material": sc.material.model_copy(update={"model": model})})
+    problem = sc.build()
+
+    def simulate(pose: NeedlePose):
+        return simulate_insertion(
+            problem.tissue, pose, problem.law, targets, problem.settings
+        ).targets_final
+
+    return simulate
+
+
+def _iteration_dict(it: PlanIteration) -> dict[str, Any]:
+    return {
+        "insertion_point": it.pose.insertion_point.tolist(),
+        "direction": it.pose.direction.tolist(),
+        "yaw_deg": it.pose.yaw_deg,
+        "pitch_deg": it.pose.pitch_deg,
+        "depth_mm": it.pose.depth_mm,
+        "error_mm": it.error_mm,
+        "targets_final": it.targets_final.tolist(),
+        "tip": it.pose.tip.tolist(),
+        "fitted_point": it.fitted_point.tolist(),
+        "fitted_direction": it.fitted_direction.tolist(),
+        "change": it.change.tolist(),
+        "relative_change": it.relative_change,
+    }
+
+
+def _pose_of(params: np.ndarray, plane: FrontPlane) -> NeedlePose:
+    xs, zs, yaw, pitch, depth = (float(p) for p in params)
+    point = plane.point + xs * plane.axes[0] + zs * plane.axes[1]
+    point = point - ((point - plane.point) @ plane.normal) * plane.normal
+    return NeedlePose(point, direction_from_angles(yaw, pitch), max(depth, 1.0))
+
+
+def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+    """Run one task; returns a JSON-ready dictionary. Pure, apart from ``report`` messages."""
+    from threadpoolctl import threadpool_limits
+
+    sc = Scenario.model_validate(task.scenario)
+    targets = set_targets(task.set_id)
+    plane = _front(sc)
+    t0 = time.perf_counter()
+
+    def say(**msg: Any) -> None:
+        if report is not None:
+            report({"set": task.set_id, "method": task.method, **msg})
+
+    with threadpool_limits(limits=1):
+        opt = sc.optimizer
+        if task.method in ("linefit", "linear"):
+            model = "linear" if task.method == "linear" else None
+            simulate = _simulator(sc, targets, model)
+            done: list[PlanIteration] = []
+
+            def on_iteration(it: PlanIteration) -> None:
+                done.append(it)
+                say(iteration=len(done), error_mm=it.error_mm)
+
+            res = optimize_insertion(
+                simulate,
+                targets,
+                plane,
+                tolerance_rel=opt.tolerance_rel,
+                max_iterations=opt.max_iterations,
+                min_step_mm=opt.min_step_mm,
+                min_step_deg=opt.min_step_deg,
+                callback=on_iteration,
+            )
+            final = res.final
+            out: dict[str, Any] = {
+                "set": task.set_id,
+                "method": task.method,
+                "targets": targets.tolist(),
+                "converged": res.converged,
+                "stop_reason": res.stop_reason,
+                "iterations": [_iteration_dict(it) for it in res.iterations],
+                "n_simulations": len(res.iterations),
+                "first_error_mm": res.iterations[0].error_mm,
+                "last_error_mm": final.error_mm,
+                "insertion_point": final.pose.insertion_point.tolist(),
+                "yaw_deg": final.pose.yaw_deg,
+                "pitch_deg": final.pose.pitch_deg,
+                "depth_mm": final.pose.depth_mm,
+            }
+            if task.method == "linear":
+                # the linear plan inserted into the (true) neo-Hookean tissue
+                nh = _simulator(sc, targets, "neo-hookean")
+                displaced = nh(final.pose)
+                out["error_in_neo_hookean_mm"] = target_error(final.pose, displaced)
+        elif task.method == "nelder-mead":
+            from scipy.optimize import minimize
+
+            simulate = _simulator(sc, targets)
+            start = pose_parameters(initial_pose(targets, plane), plane)
+            evals: list[tuple[list[float], float]] = []
+
+            def objective(p: np.ndarray) -> float:
+                try:
+                    pose = _pose_of(p, plane)
+                    err = target_error(pose, simulate(pose))
+                except (InsertionError, ValueError) as exc:
+                    log.debug("infeasible pose %s: %s", p, exc)
+                    err = 1e3
+                evals.append((list(map(float, p)), err))
+                say(evaluation=len(evals), error_mm=min(e for _, e in evals))
+                return err
+
+            steps = np.array([2.0, 2.0, 2.0, 2.0, 2.0])
+            simplex = np.vstack([start] + [start + np.diag(steps)[i] for i in range(5)])
+            res_nm = minimize(
+                objective,
+                start,
+                method="Nelder-Mead",
+                options={
+                    "maxfev": task.max_evaluations,
+                    "initial_simplex": simplex,
+                    "xatol": 0.05,
+                    "fatol": 0.01,
+                },
+            )
+            best_p, best_e = min(evals, key=lambda pe: pe[1])
+            pose = _pose_of(np.array(best_p), plane)
+            out = {
+                "set": task.set_id,
+                "method": task.method,
+                "targets": targets.tolist(),
+                "n_simulations": len(evals),
+                "first_error_mm": evals[0][1],
+                "last_error_mm": best_e,
+                "converged": bool(res_nm.success),
+                "insertion_point": pose.insertion_point.tolist(),
+                "yaw_deg": pose.yaw_deg,
+                "pitch_deg": pose.pitch_deg,
+                "depth_mm": pose.depth_mm,
+                "history_mm": [e for _, e in evals],
+            }
+        else:
+            raise ValueError(f"unknown method {task.method!r}")
+    out["wall_time_s"] = time.perf_counter() - t0
+    return out
