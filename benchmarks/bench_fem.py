@@ -432,6 +432,7 @@ def bench_size(
     label: str, target: int | None, args: argparse.Namespace, solvers: list[str]
 ) -> dict[str, Any]:
     log(f"[{label}] building mesh (target nodes: {target or 'default element size'})")
+    load_start = _loadavg()
     case = build_case(target)
     mesh, material = case["mesh"], case["material"]
     n_nodes, n_el = mesh.nodes.shape[0], mesh.tets.shape[0]
@@ -514,7 +515,16 @@ def bench_size(
         log(f"[{label}] Newton iteration with solver {name!r} (timeout {args.solve_timeout_s} s)")
         result["solvers"][name] = run_solver(asm, u, case, name, args.repeats, args.solve_timeout_s)
         log(f"[{label}]   {name}: {result['solvers'][name]['status']}")
+    result["loadavg_1min"] = {"start": load_start, "end": _loadavg()}
     return result
+
+
+def _loadavg() -> float | None:
+    """1-minute load average: above the number of cores, other work competed for the CPUs."""
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return None
 
 
 # --------------------------------------------------------------------------------- reporting
@@ -624,8 +634,9 @@ def markdown(report: dict[str, Any]) -> str:
         "",
         "## Meshes and states",
         "",
-        "| size | h (mm) | nodes | elements | DOFs | free DOFs | nnz K | nnz K_free | state |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---|",
+        "| size | h (mm) | nodes | elements | DOFs | free DOFs | nnz K | nnz K_free | state "
+        "| load avg (start / end) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---|---:|",
     ]
     for c in cases:
         s = c["state"]
@@ -639,7 +650,7 @@ def markdown(report: dict[str, Any]) -> str:
         lines.append(
             f"| {c['size']} | {c['element_size_mm']:.2f} | {c['nodes']:,} | {c['elements']:,} | "
             f"{c['dofs']:,} | {c['free_dofs']:,} | {c['nnz_K']:,} | {c['nnz_K_free']:,} | "
-            f"{state} |"
+            f"{state} | {c['loadavg_1min']['start']} / {c['loadavg_1min']['end']} |"
         )
     lines += [
         "",

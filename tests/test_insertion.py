@@ -70,6 +70,8 @@ def test_relocation_keeps_every_element_positive(default_run, problem):
     tets = problem.tissue.mesh.tets
     relocated = [s.relocated_node for s in default_run.steps if s.relocated_node is not None]
     assert relocated  # mesh adaptation happened
+    quality = [s.relocation_min_dihedral_deg for s in default_run.steps if s.relocated_node]
+    assert min(quality) >= 5.0  # degrees: the guard of InsertionSettings.min_dihedral_deg
     for frame in default_run.frames:
         assert signed_volumes(frame.reference_nodes, tets).min() > 0
         assert signed_volumes(frame.reference_nodes + frame.displacement, tets).min() > 0

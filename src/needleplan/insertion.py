@@ -131,6 +131,7 @@ class StepRecord:
     state_iterations: int
     state_limit_hit: bool
     relocated_node: int | None
+    relocation_min_dihedral_deg: float | None
     targets: Array
 
 
@@ -231,6 +232,7 @@ class _Insertion:
         self.punctured = False
         self.puncture_depth: float | None = None
         self.cache: tuple[Array, Any] | None = None  # (f_int, tangent) assembled at self.u
+        self.last_quality: float | None = None  # min dihedral angle around the last relocation
 
     # ------------------------------------------------------------------ helpers
     def needle_nodes(self) -> NDArray[np.int64]:
@@ -244,6 +246,7 @@ class _Insertion:
         return (self.X[nodes] + u[nodes] - self.p) @ self.v
 
     def relocate(self, point: Array, eligible: NDArray[np.bool_], radius: float) -> int | None:
+        self.last_quality = None
         reloc = relocate_to_point(
             self.X,
             self.u,
@@ -257,6 +260,7 @@ class _Insertion:
         if reloc is None:
             return None
         k = reloc.node
+        self.last_quality = reloc.min_dihedral_deg
         self.X[k] = reloc.reference_position
         self.u[k] = point - reloc.reference_position
         self.asm.set_reference(self.X)
@@ -299,6 +303,7 @@ class _Insertion:
         tip = self.p + depth * self.v
         self.axial[self.state == NodeState.STUCK] += delta
         relocated = None
+        self.last_quality = None
         if self.tip_node() is None and self.punctured:
             eligible = (self.state == NodeState.FREE) & ~self.held & ~self.boundary
             relocated = self.relocate(tip, eligible, st.pickup_radius * self.h)
@@ -376,6 +381,7 @@ class _Insertion:
             state_iterations=passes,
             state_limit_hit=limit_hit,
             relocated_node=relocated,
+            relocation_min_dihedral_deg=self.last_quality if relocated is not None else None,
             targets=self.targets.positions(self.X + self.u, self.tets),
         )
 

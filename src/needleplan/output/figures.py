@@ -23,7 +23,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Ellipse
-from matplotlib.ticker import ScalarFormatter
+from matplotlib.ticker import MaxNLocator, ScalarFormatter
 from numpy.typing import ArrayLike, NDArray
 
 logger = logging.getLogger(__name__)
@@ -342,7 +342,14 @@ def _panel_title(i: int, error_mm: float | None) -> str:
 class _Panel:
     """Validated data of one planning iteration (mm)."""
 
-    __slots__ = ("error_mm", "fitted_direction", "fitted_point", "insertion_point", "targets", "tip")
+    __slots__ = (
+        "error_mm",
+        "fitted_direction",
+        "fitted_point",
+        "insertion_point",
+        "targets",
+        "tip",
+    )
 
     def __init__(self, i: int, it: Mapping[str, Any]) -> None:
         if not isinstance(it, Mapping):
@@ -458,6 +465,8 @@ def plot_iterations_3d(
     # its own span so that flat directions stay visible. Degenerate axes get +- 2 mm.
     limits = _axis_limits(dmin, dmax, pad=pad if equal_aspect else None)
     ranges = limits[:, 1] - limits[:, 0] if equal_aspect else np.ones(3)
+    # fewer ticks on the short sides of the box, so that their labels do not overlap
+    nbins = [max(2, round(5 * float(r / ranges.max()))) for r in ranges]
 
     n = len(panels)
     ncols = min(n, 3)
@@ -474,6 +483,8 @@ def plot_iterations_3d(
         ax.set_xlim(*limits[0])
         ax.set_ylim(*limits[1])
         ax.set_zlim(*limits[2])
+        for axis, nb in zip((ax.xaxis, ax.yaxis, ax.zaxis), nbins, strict=True):
+            axis.set_major_locator(MaxNLocator(nbins=nb, steps=[1, 2, 5, 10], min_n_ticks=1))
         _plain_ticks(ax.xaxis, ax.yaxis, ax.zaxis)
         ax.set_box_aspect(tuple(float(r) for r in ranges), zoom=0.9)
         ax.set_xlabel("x (mm)")
@@ -557,9 +568,7 @@ def plot_iterations_projections(
         ty = np.concatenate([p.targets[:, 1], initial[:, 1]])
         margin = max(0.1 * float(np.ptp(ty)), 2.0)
         lines.append(
-            _line_across_y(
-                p.fitted_point, p.fitted_direction, ty.min() - margin, ty.max() + margin
-            )
+            _line_across_y(p.fitted_point, p.fitted_direction, ty.min() - margin, ty.max() + margin)
         )
     allpts = np.vstack(
         [initial, *(p.core_points() for p in panels), *(ln for ln in lines if ln is not None)]
@@ -577,13 +586,24 @@ def plot_iterations_projections(
         for col, (p, line) in enumerate(zip(panels, lines, strict=True)):
             ax = axes[row, col]
             ax.plot(
-                initial[:, 1], initial[:, c], "x", color="0.4", ms=7, mew=1.5, ls="none",
+                initial[:, 1],
+                initial[:, c],
+                "x",
+                color="0.4",
+                ms=7,
+                mew=1.5,
+                ls="none",
                 label="initial targets",
-            )  # fmt: skip
+            )
             ax.plot(
-                p.targets[:, 1], p.targets[:, c], "o", color="C3", ms=5, ls="none",
+                p.targets[:, 1],
+                p.targets[:, c],
+                "o",
+                color="C3",
+                ms=5,
+                ls="none",
                 label="displaced targets",
-            )  # fmt: skip
+            )
             needle = np.vstack([p.insertion_point, p.tip])
             ax.plot(needle[:, 1], needle[:, c], "-", color="k", lw=1.8, label="needle")
             ax.plot([p.tip[1]], [p.tip[c]], "^", color="k", ms=5)

@@ -12,6 +12,7 @@
 - ``steps``: one entry per needle step with ``depth_mm`` (tip depth), ``axial_force_N`` (force of
   the needle on the tissue along the needle axis), ``n_stuck``, ``n_slipping``, ``tip_node``,
   ``newton_iterations``, ``state_iterations`` (solve/state-update passes), ``relocated_node``
+  and ``relocation_min_dihedral_deg`` (smallest dihedral angle of the elements around it)
 - ``mesh``: ``n_nodes``, ``n_elements``; ``wall_time_s``; ``scenario`` (the validated input);
   ``needleplan_version``
 """
@@ -63,6 +64,7 @@ def result_dict(
                 "newton_iterations": s.newton_iterations,
                 "state_iterations": s.state_iterations,
                 "relocated_node": s.relocated_node,
+                "relocation_min_dihedral_deg": s.relocation_min_dihedral_deg,
             }
             for s in result.steps
         ],
