@@ -206,7 +206,11 @@ def optimize(
 ) -> None:
     """Optimize insertion point, heading and depth (the paper's method); write plan.json."""
     from needleplan.api import plan as run_plan
-    from needleplan.output.figures import plot_error_history, plot_iterations_3d
+    from needleplan.output.figures import (
+        plot_error_history,
+        plot_iterations_3d,
+        plot_iterations_projections,
+    )
     from needleplan.output.jsonio import write_json
     from needleplan.output.staging import staged_directory
 
@@ -254,6 +258,12 @@ def optimize(
                 targets_initial=result.targets_initial,
                 equal_aspect=False,
                 title="Targets, needle and fitted line per iteration",
+            )
+            plot_iterations_projections(
+                data["iterations"],
+                stage / "plan_projections.png",
+                targets_initial=result.targets_initial,
+                title="Side (y-z) and top (y-x) views per iteration",
             )
             plot_error_history(
                 {"plan": [it["error_mm"] for it in data["iterations"]]},

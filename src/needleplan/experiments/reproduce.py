@@ -10,7 +10,8 @@ Files written (all in one output directory, staged so that a failed run writes n
 - ``table2.md``, ``table3.md``: our Tables II and III beside the paper's;
 - ``comparison.md``: no compensation vs optimized, Nelder-Mead vs the paper's method, linear vs
   neo-Hookean tissue model;
-- ``fig4_set5.png`` (iterations of set 5), ``fig5_target_grid.png``, ``error_history.png``.
+- ``fig4_set5.png`` (iterations of set 5 in 3D), ``fig4_setN_views.png`` (side and top views of
+  every set's iterations), ``fig5_target_grid.png``, ``error_history.png``.
 """
 
 from __future__ import annotations
@@ -259,7 +260,12 @@ def comparison_markdown(data: dict[str, Any]) -> str:
 
 def write_report(data: dict[str, Any], directory: Path) -> list[Path]:
     """Write reproduce.json, the tables, the comparison and the figures into ``directory``."""
-    from needleplan.output.figures import plot_error_history, plot_iterations_3d, plot_target_grid
+    from needleplan.output.figures import (
+        plot_error_history,
+        plot_iterations_3d,
+        plot_iterations_projections,
+        plot_target_grid,
+    )
     from needleplan.output.jsonio import write_json
 
     directory.mkdir(parents=True, exist_ok=True)
@@ -310,4 +316,13 @@ def write_report(data: dict[str, Any], directory: Path) -> list[Path]:
                 equal_aspect=False,
             )
         )
+        for e in data["sets"]:
+            paths.append(
+                plot_iterations_projections(
+                    e["history"],
+                    directory / f"fig4_set{e['set']}_views.png",
+                    targets_initial=set_targets(e["set"]),
+                    title=f"Set {e['set']}: side (y-z) and top (y-x) views per iteration",
+                )
+            )
     return paths

@@ -7,6 +7,7 @@ from needleplan.output.figures import (
     plot_error_history,
     plot_force_depth,
     plot_iterations_3d,
+    plot_iterations_projections,
     plot_target_grid,
 )
 from needleplan.output.jsonio import read_json, to_jsonable, write_json
@@ -18,6 +19,7 @@ __all__ = [
     "plot_error_history",
     "plot_force_depth",
     "plot_iterations_3d",
+    "plot_iterations_projections",
     "plot_target_grid",
     "read_json",
     "read_pvd",
