@@ -135,33 +135,13 @@ def simulate(
     out.print(f"Outputs in {out_dir}/ (open insertion.pvd in ParaView)")
 
 
-def _plan_dict(result, problem) -> dict:
-    from needleplan.planning.linefit import PARAMETER_NAMES
-
-    def it_dict(it):
-        return {
-            "insertion_point": it.pose.insertion_point.tolist(),
-            "direction": it.pose.direction.tolist(),
-            "yaw_deg": it.pose.yaw_deg,
-            "pitch_deg": it.pose.pitch_deg,
-            "depth_mm": it.pose.depth_mm,
-            "error_mm": it.error_mm,
-            "target_errors_mm": it.pose.distance_to_segment(it.targets_final).tolist(),
-            "targets_final": it.targets_final.tolist(),
-            "tip": it.pose.tip.tolist(),
-            "fitted_point": it.fitted_point.tolist(),
-            "fitted_direction": it.fitted_direction.tolist(),
-            "parameters": dict(zip(PARAMETER_NAMES, it.parameters.tolist(), strict=True)),
-            "change": dict(zip(PARAMETER_NAMES, it.change.tolist(), strict=True)),
-            "relative_change": it.relative_change,
-        }
-
+def _plan_dict(result) -> dict:
     final = result.final
     return {
         "converged": result.converged,
         "stop_reason": result.stop_reason,
         "targets_initial": result.targets_initial.tolist(),
-        "iterations": [it_dict(it) for it in result.iterations],
+        "iterations": [it.to_dict() for it in result.iterations],
         "plan": {**final.pose.to_dict(), "error_mm": final.error_mm},
         "first_error_mm": result.iterations[0].error_mm,
         "last_error_mm": final.error_mm,
@@ -247,7 +227,7 @@ def optimize(
                 )
         else:
             result, problem = run_plan(sc, base_dir=scenario.parent if scenario else None)
-        data = _plan_dict(result, problem)
+        data = _plan_dict(result)
         data["wall_time_s"] = time.perf_counter() - t0
         data["scenario"] = sc.model_dump(mode="json")
         with staged_directory(out_dir) as stage:

@@ -99,23 +99,6 @@ def _simulator(sc: Scenario, targets: np.ndarray, model: str | None = None) -> C
     return simulate
 
 
-def _iteration_dict(it: PlanIteration) -> dict[str, Any]:
-    return {
-        "insertion_point": it.pose.insertion_point.tolist(),
-        "direction": it.pose.direction.tolist(),
-        "yaw_deg": it.pose.yaw_deg,
-        "pitch_deg": it.pose.pitch_deg,
-        "depth_mm": it.pose.depth_mm,
-        "error_mm": it.error_mm,
-        "targets_final": it.targets_final.tolist(),
-        "tip": it.pose.tip.tolist(),
-        "fitted_point": it.fitted_point.tolist(),
-        "fitted_direction": it.fitted_direction.tolist(),
-        "change": it.change.tolist(),
-        "relative_change": it.relative_change,
-    }
-
-
 def _pose_of(params: np.ndarray, plane: FrontPlane) -> NeedlePose:
     xs, zs, yaw, pitch, depth = (float(p) for p in params)
     point = plane.point + xs * plane.axes[0] + zs * plane.axes[1]
@@ -164,7 +147,7 @@ def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None)
                 "targets": targets.tolist(),
                 "converged": res.converged,
                 "stop_reason": res.stop_reason,
-                "iterations": [_iteration_dict(it) for it in res.iterations],
+                "iterations": [it.to_dict() for it in res.iterations],
                 "n_simulations": len(res.iterations),
                 "first_error_mm": res.iterations[0].error_mm,
                 "last_error_mm": final.error_mm,

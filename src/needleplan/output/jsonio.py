@@ -12,12 +12,13 @@ import json
 import logging
 import math
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path, PurePath
 from typing import Any
 
 import numpy as np
+
+from needleplan.output.atomic import atomic_path
 
 logger = logging.getLogger(__name__)
 
@@ -142,19 +143,8 @@ def write_json(path: str | os.PathLike[str], obj: Any) -> Path:
     """
     target = Path(path)
     text = json.dumps(to_jsonable(obj), indent=2, allow_nan=False, ensure_ascii=False) + "\n"
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    tmp = Path(name)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, target)
-    except BaseException:
-        try:
-            tmp.unlink()
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic_path(target) as tmp:
+        tmp.write_text(text, encoding="utf-8")
     logger.debug("wrote %s", target)
     return target
 

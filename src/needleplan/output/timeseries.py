@@ -30,7 +30,6 @@ import logging
 import math
 import os
 import sys
-import tempfile
 import xml.etree.ElementTree as ET
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -41,6 +40,8 @@ from typing import Any
 import meshio
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from needleplan.output.atomic import atomic_path, remove_quietly, temporary_path_beside
 
 logger = logging.getLogger(__name__)
 
@@ -77,23 +78,6 @@ class Frame:
     cell_data: dict[str, ArrayLike] = field(default_factory=dict)
     lines: ArrayLike | None = None
     line_point_data: dict[str, ArrayLike] | None = None
-
-
-# ---------------------------------------------------------------------------------- atomic I/O
-def _tmp_path(target: Path) -> Path:
-    """Create (and close) an empty temporary file beside ``target`` and return its path."""
-    fd, name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(fd)
-    return Path(name)
-
-
-def _remove_quietly(path: Path) -> None:
-    try:
-        path.unlink()
-    except FileNotFoundError:
-        pass
-    except OSError as exc:  # pragma: no cover - depends on the file system
-        logger.warning("could not remove temporary file %s: %s", path, exc)
 
 
 # ---------------------------------------------------------------------------------------- PVD
@@ -147,14 +131,8 @@ def write_pvd(
     ET.indent(root, space="  ")
     data = ET.tostring(root, encoding="utf-8", xml_declaration=True) + b"\n"
 
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_path(target)
-    try:
+    with atomic_path(target) as tmp:
         tmp.write_bytes(data)
-        os.replace(tmp, target)
-    except BaseException:
-        _remove_quietly(tmp)
-        raise
     return target
 
 
@@ -412,14 +390,14 @@ class TimeSeriesWriter:
         tmps: list[Path] = []
         try:
             for m, target in targets:
-                tmp = _tmp_path(target)
+                tmp = temporary_path_beside(target)
                 tmps.append(tmp)
                 meshio.write(tmp, m, file_format="vtu", binary=True, compression="zlib")
             for tmp, (_, target) in zip(tmps, targets, strict=True):
                 os.replace(tmp, target)
         except BaseException:
             for tmp in tmps:
-                _remove_quietly(tmp)
+                remove_quietly(tmp)
             raise
 
         self._entries.append((time, fname))

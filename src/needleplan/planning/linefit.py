@@ -174,6 +174,25 @@ class PlanIteration:
     change: Array
     relative_change: float
 
+    def to_dict(self) -> dict[str, object]:
+        """JSON-ready record: pose (mm, deg), error, targets, fitted line, parameter change."""
+        return {
+            "insertion_point": self.pose.insertion_point.tolist(),
+            "direction": self.pose.direction.tolist(),
+            "yaw_deg": self.pose.yaw_deg,
+            "pitch_deg": self.pose.pitch_deg,
+            "depth_mm": self.pose.depth_mm,
+            "tip": self.pose.tip.tolist(),
+            "error_mm": self.error_mm,
+            "target_errors_mm": self.pose.distance_to_segment(self.targets_final).tolist(),
+            "targets_final": self.targets_final.tolist(),
+            "fitted_point": self.fitted_point.tolist(),
+            "fitted_direction": self.fitted_direction.tolist(),
+            "parameters": dict(zip(PARAMETER_NAMES, self.parameters.tolist(), strict=True)),
+            "change": dict(zip(PARAMETER_NAMES, self.change.tolist(), strict=True)),
+            "relative_change": self.relative_change,
+        }
+
 
 @dataclass
 class PlanResult:
