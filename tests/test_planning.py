@@ -127,15 +127,30 @@ def test_optimizer_on_a_pose_dependent_model_reaches_the_known_fixed_point():
     assert errors[-1] < errors[0]
 
 
+def test_optimizer_detects_a_two_cycle_and_plans_the_better_pose():
+    targets = np.array([[45.0, 35.0, 30.0], [45.0, 15.0, 30.0]])
+    k = {"n": 0}
+
+    def wobbling(pose):  # targets jump 3 mm left or right on alternate calls
+        k["n"] += 1
+        shift = 3.0 if k["n"] % 2 else -3.0
+        return targets + np.array([shift, 0.0, 0.0]) + (0.5 if k["n"] == 2 else 0.0)
+
+    res = optimize_insertion(wobbling, targets, FRONT, max_iterations=10)
+    assert not res.converged and res.stop_reason == "cycle" and len(res.iterations) == 3
+    assert res.final is res.best
+    assert res.final.error_mm == min(it.error_mm for it in res.iterations)
+
+
 def test_optimizer_stops_at_the_iteration_limit_and_reports_it():
     targets = np.array([[45.0, 35.0, 30.0], [45.0, 15.0, 30.0]])
     k = {"n": 0}
 
-    def wobbling(pose):
+    def drifting(pose):  # the targets keep moving further each time: no fixed point, no cycle
         k["n"] += 1
-        return targets + np.array([1.0, 0.0, 0.0]) * (-1) ** k["n"] * 3.0
+        return targets + np.array([2.0 * k["n"] ** 1.5, 0.0, 0.0])
 
-    res = optimize_insertion(wobbling, targets, FRONT, max_iterations=4)
+    res = optimize_insertion(drifting, targets, FRONT, max_iterations=4)
     assert not res.converged and len(res.iterations) == 4 and res.stop_reason == "iteration limit"
 
 

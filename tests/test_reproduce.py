@@ -64,13 +64,15 @@ def test_reduced_reproduce_writes_the_report(reduced):
             "depth_mm",
         ):
             assert key in s
-        assert s["converged"]
+        assert s["stop_reason"] in ("converged", "cycle")
         assert s["last_error_mm"] < s["first_error_mm"]
         assert s["last_error_mm"] < 1.0
         assert s["iterations"] == len(s["history"])
         assert s["insertion_point"][1] == pytest.approx(70.0)
-        # the errors in the history are those of the poses simulated
-        assert s["history"][-1]["error_mm"] == pytest.approx(s["last_error_mm"])
+        # the plan is a simulated pose: the last one when converged, else the best one
+        errors = [h["error_mm"] for h in s["history"]]
+        plan_error = errors[-1] if s["converged"] else min(errors)
+        assert s["last_error_mm"] == pytest.approx(plan_error)
     assert [s["set"] for s in data["linear"]] == [5, 9]
     assert data["nelder_mead"][0]["n_simulations"] <= 9
     for name in (

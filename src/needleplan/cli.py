@@ -168,8 +168,13 @@ def _print_plan(data: dict) -> None:
     out.print(table)
     plan = data["plan"]
     p = plan["insertion_point"]
+    status = {
+        "converged": "Converged",
+        "cycle": "Stopped on a 2-cycle (best pose kept)",
+        "iteration limit": "NOT converged (iteration limit; best pose kept)",
+    }[data["stop_reason"]]
     out.print(
-        f"{'Converged' if data['converged'] else 'NOT converged'} after "
+        f"{status} after "
         f"{len(data['iterations'])} simulations: insert at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) "
         f"mm, yaw {plan['yaw_deg']:.2f} deg, pitch {plan['pitch_deg']:.2f} deg, depth "
         f"{plan['depth_mm']:.2f} mm; error {data['first_error_mm']:.2f} -> "

@@ -4,8 +4,9 @@ Files written (all in one output directory, staged so that a failed run writes n
 
 - ``reproduce.json``: ``sets`` (the paper's method on the neo-Hookean tissue, one entry per set
   with ``set``, ``targets``, ``iterations`` (number of simulations), ``first_error_mm``,
-  ``last_error_mm``, ``insertion_point``, ``yaw_deg``, ``pitch_deg``, ``depth_mm``,
-  ``converged``, ``history`` (every iteration)), ``linear`` and ``nelder_mead`` (the
+  ``last_error_mm`` (error of the plan: the last simulation when converged, else the best),
+  ``insertion_point``, ``yaw_deg``, ``pitch_deg``, ``depth_mm`` (the plan), ``converged``,
+  ``stop_reason`` (converged, cycle, iteration limit), ``history`` (every simulation)), ``linear`` and ``nelder_mead`` (the
   comparisons), ``paper`` (the published values), ``wall_time_s``, ``scenario``;
 - ``table2.md``, ``table3.md``: our Tables II and III beside the paper's;
 - ``comparison.md``: no compensation vs optimized, Nelder-Mead vs the paper's method, linear vs
@@ -153,14 +154,14 @@ def table2_markdown(data: dict[str, Any]) -> str:
     """Table II, ours beside the paper's."""
     rows = [
         "| Set | Iterations (ours) | Iterations (paper) | 1st iteration error mm (ours) "
-        "| (paper) | Last iteration error mm (ours) | (paper) | converged |",
+        "| (paper) | Last iteration error mm (ours) | (paper) | stop |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for e in data["sets"]:
         it, first, last = PAPER_TABLE_II[e["set"]]
         rows.append(
             f"| {e['set']} | {e['iterations']} | {it} | {e['first_error_mm']:.1f} | {first} "
-            f"| {e['last_error_mm']:.2f} | {last} | {'yes' if e['converged'] else 'no'} |"
+            f"| {e['last_error_mm']:.2f} | {last} | {e['stop_reason']} |"
         )
     return "\n".join(rows) + "\n"
 

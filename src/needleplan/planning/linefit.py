@@ -11,7 +11,10 @@ It needs only a function ``simulate(pose) -> displaced targets (k, 3)``: any tis
 4. new insertion point = intersection of that line with the front surface plane;
 5. new depth = distance from the insertion point to the foot of the perpendicular from the
    distal target (eq. 14);
-6. stop when the parameters (x_s, z_s, yaw, pitch, depth) no longer change.
+6. stop when the parameters (x_s, z_s, yaw, pitch, depth) no longer change, or when the
+   proposal repeats the pose simulated two iterations before (a 2-cycle: the simulated map has
+   a jump, from discrete mesh-adaptation events near the distal target, and has no fixed
+   point; the better of the two poses is then the plan).
 
 Stop rule ([choice], documented in docs/physics.md): every component changes by less than
 ``tolerance_rel`` (1 %) of its own magnitude or by less than an absolute floor (0.1 mm for
@@ -196,7 +199,13 @@ class PlanIteration:
 
 @dataclass
 class PlanResult:
-    """Outcome of the optimizer: the full history and the final plan (the last simulated pose)."""
+    """Outcome of the optimizer: the full history and the plan.
+
+    ``stop_reason`` is ``"converged"`` (the parameters stopped changing), ``"cycle"`` (the
+    proposal repeats the pose simulated two iterations before: the iteration alternates between
+    two poses) or ``"iteration limit"``. The plan is the last simulated pose when converged,
+    otherwise the simulated pose with the smallest error.
+    """
 
     converged: bool
     iterations: list[PlanIteration]
@@ -206,7 +215,12 @@ class PlanResult:
 
     @property
     def final(self) -> PlanIteration:
-        """The last simulated iteration (the plan)."""
+        """The plan: the last iteration when converged, else the best simulated one."""
+        return self.iterations[-1] if self.converged else self.best
+
+    @property
+    def last(self) -> PlanIteration:
+        """The last simulated iteration."""
         return self.iterations[-1]
 
     @property
@@ -263,7 +277,7 @@ def optimize_insertion(
     history: list[PlanIteration] = []
     converged = False
     reason = "iteration limit"
-    for k in range(max_iterations):
+    for k in range(max_iterations):  # noqa: B007
         displaced = np.asarray(simulate(pose), dtype=np.float64).reshape(t0.shape)
         params = pose_parameters(pose, plane)
         point, direction = fit_line(displaced, into=-plane.normal)
@@ -287,7 +301,15 @@ def optimize_insertion(
             callback(it)
         if parameters_converged(params, nxt, tolerance_rel, min_step_mm, min_step_deg):
             converged = True
-            reason = "parameters changed less than the tolerance"
+            reason = "converged"
+            break
+        if len(history) >= 2 and parameters_converged(
+            history[-2].parameters, nxt, tolerance_rel, min_step_mm, min_step_deg
+        ):
+            # The proposal is the pose simulated two iterations ago: the fixed-point map jumps
+            # (a discrete mesh-adaptation event near the distal target) and the iteration
+            # alternates between two poses. More iterations would only repeat them.
+            reason = "cycle"
             break
         pose = proposal
     return PlanResult(converged, history, t0, reason)
