@@ -57,9 +57,13 @@ def _load(scenario: Path | None, overrides: list[str] | None):
     return load_scenario(scenario, overrides or [])
 
 
-def _progress(total_mm: float, quiet: bool, label: str = "insertion"):
+def _progress(total_mm: float, step_mm: float, quiet: bool, label: str = "insertion"):
     if quiet:
         return None, None
+    from needleplan.insertion import depth_schedule
+
+    n_steps = len(depth_schedule(total_mm, step_mm))
+    count = {"step": 0}
     prog = Progress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
@@ -71,10 +75,12 @@ def _progress(total_mm: float, quiet: bool, label: str = "insertion"):
     task = prog.add_task(label, total=total_mm, info="")
 
     def update(rec) -> None:
+        count["step"] += 1
         prog.update(
             task,
             completed=rec.depth_mm,
             info=(
+                f"step {count['step']:3d}/{n_steps}  "
                 f"depth {rec.depth_mm:5.1f} mm  force {rec.axial_force_N:5.2f} N  "
                 f"Newton {rec.newton_iterations:2d}  stuck {rec.n_stuck:2d}  "
                 f"slipping {rec.n_slipping:2d}"
@@ -99,7 +105,7 @@ def simulate(
     with _user_errors():
         sc = _load(scenario, overrides)
         base = scenario.parent if scenario else None
-        prog, update = _progress(sc.needle.depth_mm, quiet)
+        prog, update = _progress(sc.needle.depth_mm, sc.simulation.step_mm, quiet)
         t0 = time.perf_counter()
         if prog is not None:
             with prog:
