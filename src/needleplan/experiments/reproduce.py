@@ -7,7 +7,8 @@ Files written (all in one output directory, staged so that a failed run writes n
   ``last_error_mm`` (error of the plan: the last simulation when converged, else the best),
   ``insertion_point``, ``yaw_deg``, ``pitch_deg``, ``depth_mm`` (the plan), ``converged``,
   ``stop_reason`` (converged, cycle, iteration limit), ``history`` (every simulation)),
-  ``linear`` and ``nelder_mead`` (the comparisons), ``paper`` (the published values), ``wall_time_s``, ``scenario``;
+  ``linear`` and ``nelder_mead`` (the comparisons), ``paper`` (the published values),
+  ``wall_time_s``, ``scenario``;
 - ``table2.md``, ``table3.md``: our Tables II and III beside the paper's;
 - ``comparison.md``: no compensation vs optimized, Nelder-Mead vs the paper's method, linear vs
   neo-Hookean tissue model;
