@@ -189,3 +189,27 @@ def test_bad_inputs_are_rejected_clearly():
         npl.solve_static(mesh, mat, [99], np.zeros((1, 3)))
     with pytest.raises(ValueError, match="forces"):
         npl.solve_static(mesh, mat, [0], np.zeros((1, 3)), np.zeros((2, 3)))
+
+
+def test_modified_newton_reaches_the_same_state_with_fewer_factorizations():
+    mesh, nodes, vals = sheared_block(shear=6.0)
+    asm = Assembler(mesh.nodes, mesh.tets, NeoHookean(lam=LAM, mu=MU))
+    cons = NodalConstraints.fixed(nodes, vals)
+    exact = solve_equilibrium(asm, cons, options=NewtonOptions(rtol=1e-10))
+    opt = NewtonOptions(rtol=1e-10, reuse_factorization=True)
+    modified = solve_equilibrium(asm, cons, options=opt, initial_increment=0.25)
+    np.testing.assert_allclose(modified.displacement, exact.displacement, atol=1e-8)
+    # a second solve with the same constrained dofs starts from the stored factorization
+    again = solve_equilibrium(
+        asm,
+        NodalConstraints.fixed(nodes, 1.05 * vals),
+        options=opt,
+        u_start=modified.displacement,
+        factorization=modified.factorization,
+    )
+    assert again.factorizations <= 1 < again.iterations
+    ref = solve_equilibrium(
+        asm, NodalConstraints.fixed(nodes, 1.05 * vals), options=NewtonOptions(rtol=1e-10)
+    )
+    np.testing.assert_allclose(again.displacement, ref.displacement, atol=1e-8)
+    assert modified.factorizations < modified.iterations

@@ -94,7 +94,9 @@ class InsertionSettings:
     """
 
     step_mm: float = 1.0
-    newton: NewtonOptions = field(default_factory=lambda: NewtonOptions(rtol=1e-6, dtol=1e-5))
+    newton: NewtonOptions = field(
+        default_factory=lambda: NewtonOptions(rtol=1e-6, dtol=1e-5, reuse_factorization=True)
+    )
     max_state_iterations: int = 12
     pickup_radius: float = 0.75
     length_cap: float = 1.0
@@ -233,6 +235,7 @@ class _Insertion:
         self.puncture_depth: float | None = None
         self.cache: tuple[Array, Any] | None = None  # (f_int, tangent) assembled at self.u
         self.last_quality: float | None = None  # min dihedral angle around the last relocation
+        self.factorization: Any = None  # reduced tangent factorization, reused between solves
 
     # ------------------------------------------------------------------ helpers
     def needle_nodes(self) -> NDArray[np.int64]:
@@ -328,8 +331,10 @@ class _Insertion:
                 f_start=self.f,
                 options=st.newton,
                 start_state=self.cache,
+                factorization=self.factorization,
             )
             self.cache = (eq.internal_force.reshape(-1), eq.tangent)
+            self.factorization = eq.factorization
             newton_its += eq.iterations
             self.u, self.f, reaction = eq.displacement.copy(), forces, eq.reaction
             nodes = self.needle_nodes()

@@ -260,6 +260,7 @@ class SimulationConfig(_Model):
     friction_length_cap_elements: PositiveFloat = 1.0
     min_dihedral_deg: Annotated[float, Field(ge=0, lt=60)] = 5.0
     linear_solver: str = "scipy"
+    modified_newton: bool = True  # reuse the factorized tangent while it converges fast
 
     @field_validator("linear_solver")
     @classmethod
@@ -279,6 +280,7 @@ class SimulationConfig(_Model):
                 dtol=1e-5,
                 max_iterations=self.newton_max_iterations,
                 linear_solver=self.linear_solver,
+                reuse_factorization=self.modified_newton,
             ),
             max_state_iterations=self.max_state_iterations,
             pickup_radius=self.pickup_radius_elements,

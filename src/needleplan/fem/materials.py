@@ -202,17 +202,25 @@ class LinearElastic(Material):
 def _isotropic_stiffness(G: Array, s: Array, mu: Array, c1: Array, c2: Array) -> Array:
     """K_aibk = mu (G_a . G_b) d_ik + c1 s_ak s_bi + c2 s_ai s_bk, shape (m, 4, 3, 4, 3).
 
-    ``G`` (m, 4, 3) reference and ``s`` (m, 4, 3) spatial shape-function gradients. Built in
-    the (m, a, b, i, k) layout from one outer product, then transposed once.
+    ``G`` (m, 4, 3) reference and ``s`` (m, 4, 3) spatial shape-function gradients. One outer
+    product ``s_ai s_bk`` in the final (a i)(b k) layout; the ``c1`` term is the same product
+    with the node blocks swapped (a <-> b), which needs a single strided copy.
     """
-    outer = s[:, :, None, :, None] * s[:, None, :, None, :]  # (m, a, b, i, k) = s_ai s_bk
-    K = c2[:, None, None, None, None] * outer
-    K += c1[:, None, None, None, None] * outer.swapaxes(3, 4)
+    m = s.shape[0]
+    s12 = s.reshape(m, 12)
+    outer = np.matmul(s12[:, :, None], s12[:, None, :])  # (m, 12, 12): s_ai s_bk
+    K = np.empty((m, 4, 3, 4, 3))
+    np.multiply(
+        outer.reshape(m, 4, 3, 4, 3).transpose(0, 3, 2, 1, 4),
+        c1[:, None, None, None, None],
+        out=K,
+    )
+    flat = K.reshape(m, 12, 12)
+    flat += c2[:, None, None] * outer
     gg = np.matmul(G, G.swapaxes(1, 2)) * mu[:, None, None]  # (m, a, b)
-    K[..., 0, 0] += gg
-    K[..., 1, 1] += gg
-    K[..., 2, 2] += gg
-    return np.ascontiguousarray(K.transpose(0, 1, 3, 2, 4))
+    for i in range(3):
+        K[:, :, i, :, i] += gg
+    return K
 
 
 def inverse_and_determinant(F: Array) -> tuple[Array, Array]:

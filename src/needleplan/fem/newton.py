@@ -44,6 +44,10 @@ class NewtonOptions:
     max_cutbacks : halvings of the load increment before giving up.
     line_search_steps : halvings allowed to keep J > 0 and reduce the residual.
     linear_solver : name in :mod:`needleplan.fem.linsolve`.
+    reuse_factorization : modified Newton: keep the factorized tangent (also across solves with
+        the same constrained dofs) while each iteration reduces the residual at least by the
+        factor ``reuse_max_ratio``; refactor at the current state otherwise. Exact Newton
+        (quadratic convergence) when False.
     """
 
     rtol: float = 1e-10
@@ -53,12 +57,23 @@ class NewtonOptions:
     max_cutbacks: int = 12
     line_search_steps: int = 12
     linear_solver: str = "scipy"
+    reuse_factorization: bool = False
+    reuse_max_ratio: float = 0.2
 
     def __post_init__(self) -> None:
         if not (self.rtol > 0 and self.dtol > 0 and self.atol >= 0):
             raise ValueError("tolerances must be positive")
         if self.max_iterations < 1 or self.max_cutbacks < 0 or self.line_search_steps < 0:
             raise ValueError("iteration limits must be non-negative (max_iterations >= 1)")
+
+
+@dataclass(frozen=True, eq=False)
+class Factorization:
+    """A factorized reduced tangent, reusable while the constrained dofs stay the same."""
+
+    key: bytes
+    solve: object
+    K_fp: sp.csr_matrix
 
 
 @dataclass
@@ -85,6 +100,8 @@ class EquilibriumResult:
     cutbacks: int
     residual_history: list[float] = field(default_factory=list)
     tangent: sp.csr_matrix | None = field(default=None, repr=False)
+    factorizations: int = 0
+    factorization: Factorization | None = field(default=None, repr=False)
 
 
 class _Increment:
@@ -95,6 +112,7 @@ class _Increment:
         assembler: Assembler,
         constraints: NodalConstraints,
         options: NewtonOptions,
+        factorization: Factorization | None = None,
     ) -> None:
         self.asm = assembler
         self.c = constraints
@@ -105,11 +123,35 @@ class _Increment:
         mask = np.ones(n_dofs, dtype=bool)
         mask[self.pd] = False
         self.free = np.flatnonzero(mask)
+        self.key = b"".join(
+            [self.pd.tobytes(), constraints.nodes.tobytes(), constraints.frames.tobytes()]
+        )
+        self.fact = (
+            factorization if factorization is not None and factorization.key == self.key else None
+        )
+        self.factorizations = 0
         self.iterations = 0
         self.history: list[float] = []
         # Residuals below this are round-off (forces of strain ~1e-13 in double precision).
         self.roundoff = 1e3 * np.finfo(float).eps * assembler.force_scale
         self.size = float(np.ptp(assembler.reference_nodes, axis=0).max())
+
+    def evaluate(self, u: Array) -> tuple[Array, sp.csr_matrix | None]:
+        """Internal force and (unless only forces are needed) tangent at u."""
+        if self.opt.reuse_factorization:
+            return self.asm.internal_force(u), None
+        return self.asm.force_and_tangent(u)
+
+    def refactor(self, u: Array, K: sp.csr_matrix | None) -> sp.csr_matrix:
+        """Factorize the reduced tangent at u; returns the full tangent used."""
+        if K is None:
+            _, K = self.asm.force_and_tangent(u)
+        K_loc = (self.T.T @ K @ self.T).tocsr() if self.T is not None else K
+        K_f = K_loc[self.free]
+        solve = factorize(self.opt.linear_solver, K_f[:, self.free]) if self.free.size else None
+        self.fact = Factorization(self.key, solve, K_f[:, self.pd])
+        self.factorizations += 1
+        return K
 
     def local(self, vec: Array) -> Array:
         return self.c.to_local(vec) if self.T is not None else vec
@@ -128,7 +170,7 @@ class _Increment:
         nonlinear = self.asm.material.nonlinear
         u = u.copy()
         if cache is None:
-            cache = self.asm.force_and_tangent(u)
+            cache = self.evaluate(u)
         dnorm = np.inf
         r_last = np.inf  # residual before the last increment
         r0 = None
@@ -164,15 +206,16 @@ class _Increment:
                 )
             if closed and r0 is None:
                 r0 = rnorm
-            K_loc = (self.T.T @ K @ self.T).tocsr() if self.T is not None else K
-            K_f = K_loc[self.free]
+            ratio = rnorm / r_last if np.isfinite(r_last) and r_last > 0 else 0.0
+            if self.fact is None or not opt.reuse_factorization or ratio > opt.reuse_max_ratio:
+                cache = (f_int, self.refactor(u, K))
+            assert self.fact is not None
             rhs = -r_f
             if self.pd.size:
-                rhs = rhs - K_f[:, self.pd] @ gap
+                rhs = rhs - self.fact.K_fp @ gap
             d_loc = np.zeros(self.asm.n_dofs)
             if self.free.size:
-                solve = factorize(opt.linear_solver, K_f[:, self.free])
-                d_loc[self.free] = solve(rhs)
+                d_loc[self.free] = self.fact.solve(rhs)  # type: ignore[operator]
             d_loc[self.pd] = gap
             d = self.glob(d_loc)
             self.iterations += 1
@@ -197,7 +240,7 @@ class _Increment:
         for _ in range(self.opt.line_search_steps + 1):
             u_try = u + alpha * d
             try:
-                cache = self.asm.force_and_tangent(u_try)
+                cache = self.evaluate(u_try)
             except ElementInversionError:
                 alpha *= 0.5
                 continue
@@ -228,7 +271,8 @@ def solve_equilibrium(
     f_start: Array | None = None,
     options: NewtonOptions | None = None,
     initial_increment: float = 1.0,
-    start_state: tuple[Array, sp.csr_matrix] | None = None,
+    start_state: tuple[Array, sp.csr_matrix | None] | None = None,
+    factorization: Factorization | None = None,
 ) -> EquilibriumResult:
     """Equilibrium under prescribed components and dead loads, stepping the load as needed.
 
@@ -246,8 +290,10 @@ def solve_equilibrium(
     options : NewtonOptions, optional
     initial_increment : float
         First load increment as a fraction of the whole step.
-    start_state : (internal force (3n,), tangent), optional
+    start_state : (internal force (3n,), tangent or None), optional
         Already assembled at ``u_start`` (saves one assembly when solves follow each other).
+    factorization : Factorization, optional
+        From a previous result; reused (modified Newton) if the constrained dofs are the same.
 
     Raises
     ------
@@ -266,7 +312,7 @@ def solve_equilibrium(
         raise ValueError("forces and start displacements must be finite")
     if constraints.nodes.size and (constraints.nodes.min() < 0 or constraints.nodes.max() >= n):
         raise ValueError(f"constrained node indices must lie in 0..{n - 1}")
-    inc = _Increment(assembler, constraints, opt)
+    inc = _Increment(assembler, constraints, opt, factorization)
     v_end = constraints.prescribed_values()
     v0 = inc.local(u)[inc.pd]
     t, dt = 0.0, min(max(initial_increment, 1e-6), 1.0)
@@ -296,7 +342,7 @@ def solve_equilibrium(
         t = t_new
         increments += 1
         dt = min(2 * dt, 1.0)
-    f_int, K = cache if cache is not None else assembler.force_and_tangent(u)
+    f_int, K = cache if cache is not None else inc.evaluate(u)
     r_loc = inc.local(f_int - f_end)
     react_loc = np.zeros_like(r_loc)
     react_loc[inc.pd] = r_loc[inc.pd]
@@ -309,4 +355,6 @@ def solve_equilibrium(
         cutbacks=cutbacks,
         residual_history=inc.history,
         tangent=K,
+        factorizations=inc.factorizations,
+        factorization=inc.fact,
     )
