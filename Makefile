@@ -21,6 +21,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_fem.py
+	$(BIN)/python benchmarks/bench_insertion.py
 
 clean:
 	rm -rf $(VENV) demo-output .pytest_cache
