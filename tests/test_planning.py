@@ -137,7 +137,7 @@ def test_optimizer_detects_a_two_cycle_and_plans_the_better_pose():
         return targets + np.array([shift, 0.0, 0.0]) + (0.5 if k["n"] == 2 else 0.0)
 
     res = optimize_insertion(wobbling, targets, FRONT, max_iterations=10)
-    assert not res.converged and res.stop_reason == "cycle" and len(res.iterations) == 3
+    assert not res.converged and res.stop_reason == "cycle" and len(res.iterations) == 4
     assert res.final is res.best
     assert res.final.error_mm == min(it.error_mm for it in res.iterations)
 

@@ -12,7 +12,8 @@ It needs only a function ``simulate(pose) -> displaced targets (k, 3)``: any tis
 5. new depth = distance from the insertion point to the foot of the perpendicular from the
    distal target (eq. 14);
 6. stop when the parameters (x_s, z_s, yaw, pitch, depth) no longer change, or when the
-   proposal repeats the pose simulated two iterations before (a 2-cycle: the simulated map has
+   iteration settles into a 2-cycle (the proposal repeats the pose simulated two iterations
+   before, and the last pose the one before that: the simulated map has
    a jump, from discrete mesh-adaptation events near the distal target, and has no fixed
    point; the better of the two poses is then the plan).
 
@@ -202,9 +203,10 @@ class PlanResult:
     """Outcome of the optimizer: the full history and the plan.
 
     ``stop_reason`` is ``"converged"`` (the parameters stopped changing), ``"cycle"`` (the
-    proposal repeats the pose simulated two iterations before: the iteration alternates between
-    two poses) or ``"iteration limit"``. The plan is the last simulated pose when converged,
-    otherwise the simulated pose with the smallest error.
+    iteration alternates between two poses: the proposal repeats the pose simulated two
+    iterations before, and the last pose the one before that) or ``"iteration limit"``. The
+    plan is the last simulated pose when converged, otherwise the simulated pose with the
+    smallest error.
     """
 
     converged: bool
@@ -303,10 +305,15 @@ def optimize_insertion(
             converged = True
             reason = "converged"
             break
-        if len(history) >= 2 and parameters_converged(
-            history[-2].parameters, nxt, tolerance_rel, min_step_mm, min_step_deg
+        if len(history) >= 3 and all(
+            parameters_converged(a, b, tolerance_rel, min_step_mm, min_step_deg)
+            for a, b in (
+                (history[-2].parameters, nxt),
+                (history[-3].parameters, history[-1].parameters),
+            )
         ):
-            # The proposal is the pose simulated two iterations ago: the fixed-point map jumps
+            # The proposal is the pose simulated two iterations ago, and the last pose the one
+            # simulated two before it: the fixed-point map jumps
             # (a discrete mesh-adaptation event near the distal target) and the iteration
             # alternates between two poses. More iterations would only repeat them.
             reason = "cycle"
