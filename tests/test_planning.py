@@ -137,7 +137,8 @@ def test_optimizer_detects_a_two_cycle_and_plans_the_better_pose():
         return targets + np.array([shift, 0.0, 0.0]) + (0.5 if k["n"] == 2 else 0.0)
 
     res = optimize_insertion(wobbling, targets, FRONT, max_iterations=10)
-    assert not res.converged and res.stop_reason == "cycle" and len(res.iterations) == 4
+    # the 0.5 mm offset of call 2 delays the confirmation: poses 42, 48, 42, 48 from call 3 on
+    assert not res.converged and res.stop_reason == "cycle" and len(res.iterations) == 6
     assert res.final is res.best
     assert res.final.error_mm == min(it.error_mm for it in res.iterations)
 
