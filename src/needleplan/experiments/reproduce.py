@@ -298,7 +298,10 @@ def write_report(data: dict[str, Any], directory: Path) -> list[Path]:
     )
     if data["sets"]:
         hist = {f"set {e['set']}": [h["error_mm"] for h in e["history"]] for e in data["sets"]}
-        paper = {f"set {e['set']}": PAPER_TABLE_II[e["set"]][1:] for e in data["sets"]}
+        paper = {
+            f"set {e['set']}": (*PAPER_TABLE_II[e["set"]][1:], PAPER_TABLE_II[e["set"]][0])
+            for e in data["sets"]
+        }
         paths.append(
             plot_error_history(
                 hist,

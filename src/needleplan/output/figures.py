@@ -188,9 +188,11 @@ def plot_error_history(
         error before the first update). NaN values leave gaps.
     path : str or path-like
         Output PNG file.
-    paper_values : mapping of str to (float, float), optional
-        Published ``(initial_error, final_error)`` (mm) per label of ``histories``, drawn as
-        open squares at the first and the last iteration of that history, in its colour.
+    paper_values : mapping of str to (float, float) or (float, float, int), optional
+        Published ``(initial_error, final_error[, n_iterations])`` (mm) per label of
+        ``histories``, drawn as open squares at iteration 1 and at the published iteration
+        count (default: the last iteration of that history), in its colour. Iterations are
+        numbered from 1.
     log_y : bool, default False
         Logarithmic error axis (non-positive errors are not shown then).
     title : str, optional
@@ -215,30 +217,33 @@ def plot_error_history(
         if a.size == 0:
             raise ValueError(f"history {label!r} is empty")
         curves[str(label)] = a
-    paper: dict[str, tuple[float, float]] = {}
+    paper: dict[str, tuple[float, float, float | None]] = {}
     for label, val in (paper_values or {}).items():
         if str(label) not in curves:
             raise ValueError(
                 f"paper_values has label {label!r}, which is not in histories ({sorted(curves)})"
             )
         try:
-            v0, v1 = (float(v) for v in val)
+            values = [float(v) for v in val]
+            if len(values) not in (2, 3):
+                raise ValueError
         except (TypeError, ValueError) as exc:
             raise ValueError(
-                f"paper_values[{label!r}] must be (initial_error, final_error), got {val!r}"
+                f"paper_values[{label!r}] must be (initial_error, final_error) or "
+                f"(initial_error, final_error, n_iterations), got {val!r}"
             ) from exc
-        paper[str(label)] = (v0, v1)
+        paper[str(label)] = (values[0], values[1], values[2] if len(values) == 3 else None)
 
     fig = _new_figure((6.4, 4.4))
     ax = fig.add_subplot()
     for i, (label, a) in enumerate(curves.items()):
         color = f"C{i % 10}"
-        it = np.arange(a.size)
+        it = np.arange(1, a.size + 1)
         ax.plot(it, a, "-o", color=color, ms=4, lw=1.5, label=label)
         if label in paper:
-            v0, v1 = paper[label]
+            v0, v1, n_paper = paper[label]
             ax.plot(
-                [0, a.size - 1],
+                [1, a.size if n_paper is None else n_paper],
                 [v0, v1],
                 "s",
                 color=color,
@@ -252,7 +257,7 @@ def plot_error_history(
     max_len = max(a.size for a in curves.values())
     ax.set_xlim(-0.3, max(max_len - 1, 1) + 0.3)
     ax.xaxis.get_major_locator().set_params(integer=True)
-    ax.set_xlabel("iteration")
+    ax.set_xlabel("iteration (simulation)")
     ax.set_ylabel("targeting error (mm)")
     ax.grid(True, which="both" if log_y else "major", alpha=0.4)
     ax.legend(loc="best", fontsize="small", ncol=2 if len(curves) + len(paper) > 6 else 1)
