@@ -42,6 +42,11 @@ SetOpt = Annotated[
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress display.")]
 
 
+def _f(x: float, digits: int = 2) -> str:
+    """Fixed-point text without a negative zero."""
+    return f"{round(float(x), digits) + 0.0:.{digits}f}"
+
+
 @contextmanager
 def _user_errors():
     try:
@@ -164,12 +169,8 @@ def _print_plan(data: dict) -> None:
         p = it["insertion_point"]
         table.add_row(
             str(k),
-            f"{p[0]:.2f}",
-            f"{p[2]:.2f}",
-            f"{it['yaw_deg']:.2f}",
-            f"{it['pitch_deg']:.2f}",
-            f"{it['depth_mm']:.2f}",
-            f"{it['error_mm']:.2f}",
+            *(_f(v) for v in (p[0], p[2], it["yaw_deg"], it["pitch_deg"], it["depth_mm"])),
+            _f(it["error_mm"]),
         )
     out.print(table)
     plan = data["plan"]
@@ -182,7 +183,7 @@ def _print_plan(data: dict) -> None:
     out.print(
         f"{status} after "
         f"{len(data['iterations'])} simulations: insert at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) "
-        f"mm, yaw {plan['yaw_deg']:.2f} deg, pitch {plan['pitch_deg']:.2f} deg, depth "
+        f"mm, yaw {_f(plan['yaw_deg'])} deg, pitch {_f(plan['pitch_deg'])} deg, depth "
         f"{plan['depth_mm']:.2f} mm; error {data['first_error_mm']:.2f} -> "
         f"{data['last_error_mm']:.2f} mm"
     )
@@ -216,8 +217,8 @@ def optimize(
             if not quiet:
                 console.print(
                     f"  simulation {count['n']}: error {it.error_mm:.2f} mm "
-                    f"(yaw {it.pose.yaw_deg:.2f} deg, pitch {it.pose.pitch_deg:.2f} deg, "
-                    f"depth {it.pose.depth_mm:.2f} mm)",
+                    f"(yaw {_f(it.pose.yaw_deg)} deg, pitch {_f(it.pose.pitch_deg)} deg, "
+                    f"depth {_f(it.pose.depth_mm)} mm)",
                     highlight=False,
                 )
 

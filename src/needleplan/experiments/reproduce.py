@@ -186,7 +186,8 @@ def table3_markdown(data: dict[str, Any]) -> str:
         + f"| optimized insertion point (mm) | ({ip[0]:.1f}, {ip[1]:.1f}, {ip[2]:.1f}) "
         f"| (43.1, 70, 25.9) |\n"
         f"| optimized depth (mm) | {e['depth_mm']:.1f} | {p['depth_mm']} |\n"
-        f"| optimized (yaw, pitch) (deg) | ({e['yaw_deg']:.2f}, {e['pitch_deg']:.2f}) "
+        f"| optimized (yaw, pitch) (deg) | ({round(e['yaw_deg'], 2) + 0.0:.2f}, "
+        f"{round(e['pitch_deg'], 2) + 0.0:.2f}) "
         f"| ({p['yaw_deg']}, {p['pitch_deg']}) |\n"
     )
 
