@@ -131,3 +131,33 @@ def test_mesh_command_writes_a_readable_mesh(tmp_path):
 
     m = read_mesh(tmp_path / "m.vtu")
     assert m.n_nodes == 653 and set(np.unique(m.regions)) == {0, 1}
+
+
+def test_simulate_a_mesh_read_from_a_file(tmp_path):
+    """A 'patient' mesh from a file (here the phantom written as Gmsh), scenario in YAML."""
+    from needleplan.mesh.io import write_mesh
+    from needleplan.mesh.phantom import box_with_ellipsoid
+
+    write_mesh(tmp_path / "patient.msh", box_with_ellipsoid(element_size_mm=18.0))
+    sc = tmp_path / "patient.yaml"
+    sc.write_text(
+        "mesh:\n  kind: file\n  path: patient.msh\n"
+        "supports:\n  fixed: []\n  planes:\n    - {axis: z, value_mm: 0.0}\n"
+        "needle:\n  depth_mm: 20.0\n"
+        "simulation:\n  step_mm: 2.0\n"
+        "targets:\n  points_mm: [[45.0, 60.0, 30.0], [45.0, 55.0, 30.0]]\n"
+        "output:\n  time_series: false\n"
+    )
+    out = tmp_path / "out"
+    res = runner.invoke(app, ["simulate", str(sc), "--out", str(out), "--quiet"])
+    assert res.exit_code == 0, res.output
+    data = json.loads((out / "result.json").read_text())
+    assert data["mesh"]["n_nodes"] == box_with_ellipsoid(element_size_mm=18.0).n_nodes
+    assert len(data["steps"]) == 10
+    assert not (out / "insertion.pvd").exists() and (out / "force_depth.png").exists()
+    moved = np.subtract(data["targets_final"], data["targets_initial"])
+    assert np.all(moved[:, 1] < 0)  # dragged along -y, the insertion direction
+    # a missing file is reported with its path
+    sc.write_text("mesh:\n  kind: file\n  path: nowhere.vtu\n")
+    res = runner.invoke(app, ["simulate", str(sc), "--out", str(out / "x"), "--quiet"])
+    assert res.exit_code == 2 and "nowhere.vtu" in res.output
