@@ -146,3 +146,30 @@ def test_bad_inputs_are_reported(problem):
 
     with pytest.raises(InsertionError, match="insertion point"):
         simulate_insertion(problem.tissue, off_surface, problem.law, problem.targets)
+
+
+def test_targets_keep_their_positions_across_a_relocation(problem):
+    """Mesh adaptation moves a node in the reference mesh; the targets must not jump."""
+    from needleplan.insertion import _Insertion
+
+    run = _Insertion(
+        problem.tissue, problem.pose, problem.law, problem.targets, InsertionSettings()
+    )
+    run.enter()
+    checked = 0
+    for depth in np.arange(1.0, 40.0):
+        if run.punctured and run.tip_node() is None:
+            tip = problem.pose.point_at(depth)
+            before = run.targets.positions(run.X + run.u, run.tets)
+            ref_before = run.targets.reference.copy()
+            eligible = (run.state == NodeState.FREE) & ~run.held & ~run.boundary
+            node = run.relocate(tip, eligible, 0.75 * run.h)
+            if node is not None:
+                after = run.targets.positions(run.X + run.u, run.tets)
+                np.testing.assert_allclose(after, before, atol=1e-9)
+                np.testing.assert_allclose(run.X[node] + run.u[node], tip, atol=1e-12)
+                checked += 1
+                run.state[node] = NodeState.TIP
+                assert np.abs(run.targets.reference - ref_before).max() < 5.0
+        run.step(float(depth), 1.0)
+    assert checked >= 1

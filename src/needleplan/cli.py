@@ -19,6 +19,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from needleplan.errors import NeedleplanError
+from needleplan.output.staging import check_output_directory
 
 app = typer.Typer(
     add_completion=False,
@@ -51,8 +52,9 @@ def _f(x: float, digits: int = 2) -> str:
 def _user_errors():
     try:
         yield
-    except (NeedleplanError, ValueError, FileNotFoundError) as exc:
-        console.print(f"[bold red]error:[/] {exc}", highlight=False, markup=True)
+    except (NeedleplanError, ValueError, OSError) as exc:
+        console.print("[bold red]error:[/] ", end="")
+        console.print(str(exc), highlight=False, markup=False)
         raise typer.Exit(2) from None
 
 
@@ -109,6 +111,7 @@ def simulate(
 
     with _user_errors():
         sc = _load(scenario, overrides)
+        check_output_directory(out_dir)
         base = scenario.parent if scenario else None
         prog, update = _progress(sc.needle.depth_mm, sc.simulation.step_mm, quiet)
         t0 = time.perf_counter()
@@ -208,6 +211,7 @@ def optimize(
 
     with _user_errors():
         sc = _load(scenario, overrides)
+        check_output_directory(out_dir)
         t0 = time.perf_counter()
         status = console.status("optimizing", spinner="dots") if not quiet else None
         count = {"n": 0}
@@ -302,6 +306,7 @@ def reproduce(
 
     with _user_errors():
         sc = _load(None, overrides)
+        check_output_directory(out_dir)
         try:
             set_list, base_list = parse(sets), parse(baseline_sets)
         except ValueError:

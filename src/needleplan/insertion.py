@@ -264,11 +264,14 @@ class _Insertion:
             return None
         k = reloc.node
         self.last_quality = reloc.min_dihedral_deg
+        current = self.targets.positions(self.X + self.u, self.tets)
         self.X[k] = reloc.reference_position
         self.u[k] = point - reloc.reference_position
         self.asm.set_reference(self.X)
         self.cache = None
-        self.targets.locate(self.X, self.tets)
+        # Targets keep their current positions: they are re-located in the deformed mesh, and
+        # their reference coordinates follow from the same barycentric coordinates.
+        self.targets.follow(current, self.X, self.X + self.u, self.tets)
         log.debug("relocated node %d by %.3f mm onto %s", k, reloc.distance_mm, point)
         return k
 
@@ -355,6 +358,8 @@ class _Insertion:
             if not changed.any():
                 limit_hit = False
                 break
+            if passes == st.max_state_iterations:
+                break  # keep the states that the last solve used, so the step stays consistent
             for k, old, nw in zip(
                 nodes[changed], self.state[nodes][changed], new[changed], strict=True
             ):
@@ -368,7 +373,8 @@ class _Insertion:
             self.state[nodes] = new
         if limit_hit:
             log.warning(
-                "stick-slip states still changing after %d passes at depth %.2f mm",
+                "stick-slip states still changing after %d passes at depth %.2f mm; "
+                "the step keeps the states of its last solve",
                 st.max_state_iterations,
                 depth,
             )

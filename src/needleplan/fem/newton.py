@@ -338,6 +338,7 @@ def solve_equilibrium(
             log.debug("cut-back at t=%.4f: %s", t, exc)
             dt *= 0.5
             cache = None
+            inc.fact = None  # it may have been factorized at a diverging iterate
             continue
         t = t_new
         increments += 1

@@ -1,4 +1,11 @@
-"""Targets as material points: fixed reference coordinates, followed through the deformation."""
+"""Targets as material points, followed through the deformation and through mesh adaptation.
+
+A target is a point of an element, given by barycentric coordinates: its reference position is
+the barycentric combination of the element's reference nodes, its current position that of the
+current nodes. Mesh adaptation moves one node in the reference mesh; the targets then keep their
+*current* positions (the deformed configuration is what the adaptation preserves) and get new
+host elements and reference coordinates (:meth:`MaterialPoints.follow`).
+"""
 
 from __future__ import annotations
 
@@ -11,10 +18,11 @@ Array = NDArray[np.float64]
 
 
 class MaterialPoints:
-    """Points (k, 3) mm given in undeformed coordinates, located in the (changing) reference mesh.
+    """Points (k, 3) mm given in undeformed coordinates, tracked as material points.
 
-    Call :meth:`locate` whenever the reference mesh changes (mesh adaptation); positions are
-    interpolated linearly inside the host element.
+    :meth:`locate` finds them in the reference mesh at the start; after mesh adaptation
+    :meth:`follow` keeps their current positions. Positions are interpolated linearly inside
+    the host element.
     """
 
     def __init__(self, reference_points: ArrayLike) -> None:
@@ -41,6 +49,30 @@ class MaterialPoints:
             raise ValueError(
                 f"target {first} at {self.reference[first].tolist()} mm lies outside the tissue"
             ) from exc
+
+    def follow(
+        self,
+        current_positions: Array,
+        reference_nodes: Array,
+        current_nodes: Array,
+        tets: NDArray[np.int64],
+    ) -> None:
+        """Re-locate the targets at ``current_positions`` (k, 3) mm in the current mesh.
+
+        Used after mesh adaptation: positions stay continuous, reference coordinates update.
+        """
+        if len(self) == 0:
+            return
+        elements, bary, inside = PointLocator(current_nodes, tets).locate_nearest(
+            current_positions, tol=1e-9
+        )
+        if not inside.all():
+            first = int(np.flatnonzero(~inside)[0])
+            raise ValueError(
+                f"target {first} at {current_positions[first].tolist()} mm left the tissue"
+            )
+        self.elements, self.bary = elements, bary
+        self.reference = np.einsum("ka,kai->ki", bary, reference_nodes[tets[elements]])
 
     def positions(self, current_nodes: Array, tets: NDArray[np.int64]) -> Array:
         """Current positions (k, 3) mm given current node positions (n, 3)."""
