@@ -134,10 +134,10 @@ def test_optimizer_detects_a_two_cycle_and_plans_the_better_pose():
     def wobbling(pose):  # targets jump 3 mm left or right on alternate calls
         k["n"] += 1
         shift = 3.0 if k["n"] % 2 else -3.0
-        return targets + np.array([shift, 0.0, 0.0]) + (0.5 if k["n"] == 2 else 0.0)
+        return targets + np.array([shift, 0.0, 0.0]) + (1.0 if k["n"] == 2 else 0.0)
 
     res = optimize_insertion(wobbling, targets, FRONT, max_iterations=10)
-    # the 0.5 mm offset of call 2 delays the confirmation: poses 42, 48, 42, 48 from call 3 on
+    # the 1 mm offset of call 2 delays the confirmation: poses 42, 48, 42, 48 from call 3 on
     assert not res.converged and res.stop_reason == "cycle" and len(res.iterations) == 6
     assert res.final is res.best
     assert res.final.error_mm == min(it.error_mm for it in res.iterations)
@@ -159,3 +159,36 @@ def test_heading_of_a_plan_follows_the_yaw_pitch_convention():
     v = direction_from_angles(7.84, -2.97)
     pose = NeedlePose(np.array([43.1, 70.0, 25.9]), v, 59.0)
     np.testing.assert_allclose(pose_parameters(pose, FRONT), [43.1, 25.9, 7.84, -2.97, 59.0])
+
+
+def test_stop_rule_does_not_depend_on_the_coordinate_origin():
+    """The same physical problem translated by 500 mm along x takes the same iterations."""
+    targets = np.array([[45.0, 35.0, 30.0], [45.0, 25.0, 30.0], [45.0, 15.0, 30.0]])
+    G = np.array([[0.4, 0.1], [0.0, 0.0], [-0.2, 0.45]])
+
+    def model(shift):
+        base = targets + shift + np.array([[0.5, -4.0, -1.0], [1.0, -5.0, -2.0], [1.5, -6.0, -3.0]])
+
+        def simulate(pose):
+            q = pose.insertion_point[[0, 2]] - np.array([45.0 + shift[0], 30.0])
+            return base + G @ q
+
+        return simulate
+
+    shift = np.array([500.0, 0.0, 0.0])
+    a = optimize_insertion(model(np.zeros(3)), targets, FRONT)
+    b = optimize_insertion(model(shift), targets + shift, FRONT)
+    assert len(a.iterations) == len(b.iterations)
+    assert a.final.error_mm == pytest.approx(b.final.error_mm, abs=1e-9)
+    np.testing.assert_allclose(
+        b.final.pose.insertion_point, a.final.pose.insertion_point + shift, atol=1e-9
+    )
+
+
+def test_angle_changes_wrap_around():
+    from needleplan.planning.linefit import parameter_change
+
+    d = parameter_change(
+        np.array([0, 0, 179.5, -179.9, 50.0]), np.array([0, 0, -179.5, 179.9, 50.0])
+    )
+    np.testing.assert_allclose(d, [0, 0, 1.0, -0.2, 0.0], atol=1e-9)

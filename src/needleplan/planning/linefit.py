@@ -18,10 +18,11 @@ It needs only a function ``simulate(pose) -> displaced targets (k, 3)``: any tis
    point; the better of the two poses is then the plan).
 
 Stop rule ([choice], documented in docs/physics.md): every component changes by less than
-``tolerance_rel`` (1 %) of its own magnitude or by less than an absolute floor (0.1 mm for
-lengths, 0.1 degree for angles), whichever is larger. A single norm over mixed mm and degrees
-would be dominated by depth and x_s and stop too early. The paper's relative norm change is
-reported too.
+``tolerance_rel`` (1 %) of a scale, or by less than an absolute floor (0.1 mm for lengths, 0.1
+degree for angles), whichever is larger. The scale of the lengths (x_s, z_s, depth) is the
+depth, so the rule does not depend on where the coordinate origin is; that of each angle is its
+own magnitude. A single norm over mixed mm and degrees would be dominated by depth and x_s and
+stop too early. The paper's relative norm change is reported too.
 """
 
 from __future__ import annotations
@@ -143,13 +144,27 @@ def pose_parameters(pose: NeedlePose, plane: FrontPlane) -> Array:
     return np.array([xs, zs, yaw, pitch, pose.depth_mm])
 
 
+def parameter_change(old: Array, new: Array) -> Array:
+    """Parameter change ``new - old`` (5,), angle differences wrapped to [-180, 180) deg."""
+    d = np.asarray(new, dtype=np.float64) - np.asarray(old, dtype=np.float64)
+    d[2:4] = (d[2:4] + 180.0) % 360.0 - 180.0
+    return d
+
+
 def parameters_converged(
     old: Array, new: Array, tolerance_rel: float, min_step_mm: float, min_step_deg: float
 ) -> bool:
-    """The component-wise stop rule (see the module docstring)."""
-    floor = np.array([min_step_mm, min_step_mm, min_step_deg, min_step_deg, min_step_mm])
-    scale = np.maximum(tolerance_rel * np.abs(new), floor)
-    return bool(np.all(np.abs(new - old) <= scale))
+    """The component-wise stop rule (see the module docstring).
+
+    Lengths (x_s, z_s, depth) are compared with ``tolerance_rel`` times the depth (the needle
+    length in the tissue: independent of where the origin is), angles with ``tolerance_rel``
+    times their own magnitude; ``min_step_mm`` and ``min_step_deg`` are floors.
+    """
+    depth = abs(float(new[4]))
+    length_tol = max(tolerance_rel * depth, min_step_mm)
+    angle_tol = np.maximum(tolerance_rel * np.abs(np.asarray(new[2:4], float)), min_step_deg)
+    scale = np.array([length_tol, length_tol, angle_tol[0], angle_tol[1], length_tol])
+    return bool(np.all(np.abs(parameter_change(old, new)) <= scale))
 
 
 @dataclass
@@ -285,7 +300,7 @@ def optimize_insertion(
         point, direction = fit_line(displaced, into=-plane.normal)
         proposal = pose_from_line(point, direction, displaced, plane)
         nxt = pose_parameters(proposal, plane)
-        change = nxt - params
+        change = parameter_change(params, nxt)
         it = PlanIteration(
             pose=pose,
             parameters=params,
