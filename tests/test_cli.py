@@ -161,3 +161,27 @@ def test_simulate_a_mesh_read_from_a_file(tmp_path):
     sc.write_text("mesh:\n  kind: file\n  path: nowhere.vtu\n")
     res = runner.invoke(app, ["simulate", str(sc), "--out", str(out / "x"), "--quiet"])
     assert res.exit_code == 2 and "nowhere.vtu" in res.output
+
+
+def test_validate_runs_the_checks_of_a_build_and_rejects_non_finite_values(tmp_path):
+    sc = tmp_path / "s.toml"
+    sc.write_text("[supports]\nfixed = ['nope']\n")
+    res = runner.invoke(app, ["validate", str(sc)])
+    assert res.exit_code == 2
+    assert "s.toml" in res.output and "supports.fixed" in res.output and "'nope'" in res.output
+    res = runner.invoke(
+        app,
+        [
+            "validate",
+            str(sc),
+            "--set",
+            "supports.fixed=['bottom']",
+            "--set",
+            "needle.insertion_point_mm=[nan, 70.0, 30.0]",
+        ],
+    )
+    assert res.exit_code == 2 and "needle.insertion_point_mm.0" in res.output
+    binary = tmp_path / "b.toml"
+    binary.write_bytes(b"\xff\xfe\x00junk")
+    res = runner.invoke(app, ["validate", str(binary)])
+    assert res.exit_code == 2 and "b.toml" in res.output and "UTF-8" in res.output

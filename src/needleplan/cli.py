@@ -49,12 +49,20 @@ def _f(x: float, digits: int = 2) -> str:
 
 
 @contextmanager
-def _user_errors():
+def _user_errors(source: Path | None = None):
+    """Turn the errors of the user's making into a message and exit code 2.
+
+    Messages that do not already name the scenario are prefixed with it.
+    """
     try:
         yield
     except (NeedleplanError, ValueError, OSError) as exc:
+        text = str(exc)
+        name = str(source) if source is not None else "default scenario"
+        if name not in text and not text.startswith("--"):
+            text = f"{name}: {text}"
         console.print("[bold red]error:[/] ", end="")
-        console.print(str(exc), highlight=False, markup=False)
+        console.print(text, highlight=False, markup=False)
         raise typer.Exit(2) from None
 
 
@@ -109,7 +117,7 @@ def simulate(
     from needleplan.output.insertion_report import write_insertion_outputs
     from needleplan.output.staging import staged_directory
 
-    with _user_errors():
+    with _user_errors(scenario):
         sc = _load(scenario, overrides)
         check_output_directory(out_dir)
         base = scenario.parent if scenario else None
@@ -209,7 +217,7 @@ def optimize(
     from needleplan.output.jsonio import write_json
     from needleplan.output.staging import staged_directory
 
-    with _user_errors():
+    with _user_errors(scenario):
         sc = _load(scenario, overrides)
         check_output_directory(out_dir)
         t0 = time.perf_counter()
@@ -393,8 +401,9 @@ def validate(
     scenario: Annotated[Path, typer.Argument(help="Scenario file.")], overrides: SetOpt = None
 ) -> None:
     """Check a scenario file and print the validated scenario as JSON."""
-    with _user_errors():
+    with _user_errors(scenario):
         sc = _load(scenario, overrides)
+        sc.build(scenario.parent)  # meshes, supports, materials: the checks a run would make
     out.print_json(json.dumps(sc.model_dump(mode="json")))
 
 
@@ -427,7 +436,7 @@ def mesh(
     from needleplan.mesh.io import write_mesh
     from needleplan.mesh.quality import QualityReport
 
-    with _user_errors():
+    with _user_errors(scenario):
         sc = _load(scenario, overrides)
         m = sc.mesh.load(scenario.parent if scenario else None)
         write_mesh(output, m)

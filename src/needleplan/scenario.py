@@ -26,7 +26,8 @@ from needleplan.mesh.tetmesh import TetMesh
 from needleplan.needle.friction import StickSlipLaw
 from needleplan.needle.pose import Needle, NeedlePose, direction_from_angles
 
-Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+Vec3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 
@@ -413,7 +414,10 @@ def read_raw(path: Path) -> dict[str, Any]:
     """Parse a TOML, YAML or JSON file into a dictionary (errors name the file)."""
     if not path.is_file():
         raise ScenarioError(f"{path}: scenario file not found")
-    text = path.read_text(encoding="utf-8")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{path}: not a UTF-8 text file ({exc.reason})") from None
     suffix = path.suffix.lower()
     try:
         if suffix == ".toml":
