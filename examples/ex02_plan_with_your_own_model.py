@@ -41,6 +41,8 @@ def run() -> dict[str, float]:
         "simulations": float(len(res.iterations)),
         "first_error_mm": res.iterations[0].error_mm,
         "final_error_mm": res.final.error_mm,
+        "entry_x_mm": float(final.insertion_point[0]),
+        "entry_z_mm": float(final.insertion_point[2]),
         "yaw_deg": final.yaw_deg,
         "pitch_deg": final.pitch_deg,
         "depth_mm": final.depth_mm,

@@ -27,20 +27,16 @@ def test_example_02_planner_with_a_custom_model():
     out = ex.run()
     assert out["converged"] == 1.0 and out["simulations"] <= 6
     assert out["final_error_mm"] < 0.05 * out["first_error_mm"]
-    # independent check: re-simulate the plan and measure target-to-segment distances densely
+    # independent check: rebuild the plan from its printed numbers, re-simulate it with the
+    # toy model and measure target-to-segment distances by dense sampling
     import numpy as np
 
     from needleplan.needle.pose import NeedlePose, direction_from_angles
 
     v = direction_from_angles(out["yaw_deg"], out["pitch_deg"])
-    # the plan enters at the front face y = 70: recover its entry from the fitted line
-    from needleplan.planning import FrontPlane, optimize_insertion
-
-    res = optimize_insertion(ex.toy_tissue, ex.TARGETS, FrontPlane.y_plane(70.0))
-    pose = res.final.pose
-    np.testing.assert_allclose(pose.direction, v, atol=1e-12)
-    x = ex.toy_tissue(NeedlePose(pose.insertion_point, v, out["depth_mm"]))
+    entry = np.array([out["entry_x_mm"], 70.0, out["entry_z_mm"]])
+    x = ex.toy_tissue(NeedlePose(entry, v, out["depth_mm"]))
     s = np.linspace(0.0, out["depth_mm"], 100001)
-    line = pose.insertion_point + s[:, None] * v
+    line = entry + s[:, None] * v
     dist = sum(np.min(np.linalg.norm(line - p, axis=1)) for p in x)
     assert dist == pytest.approx(out["final_error_mm"], abs=1e-3)

@@ -17,9 +17,15 @@ def mesh():
     return box_mesh((3, 3, 3), (L, L, L))
 
 
+def cauchy_closed_form(F):
+    """sigma = (mu / J)(b - 1) + lambda (J - 1) 1, written here independently of the package."""
+    J = np.linalg.det(F)
+    return (MU / J) * (F @ F.T - np.eye(3)) + LAM * (J - 1) * np.eye(3)
+
+
 def nominal_stress(F):
-    mat = NeoHookean(lam=LAM, mu=MU)
-    return mat.first_piola_kirchhoff(F[None], np.array([LAM]), np.array([MU]))[0]
+    """P = J sigma F^-T from the closed-form Cauchy stress (not from the package)."""
+    return np.linalg.det(F) * cauchy_closed_form(F) @ np.linalg.inv(F).T
 
 
 def consistent_tractions(mesh, P, skip=()):
@@ -94,7 +100,7 @@ def test_displacement_driven_homogeneous(mesh, case):
     np.testing.assert_allclose(
         res.reaction, expected_reaction, atol=RTOL * np.abs(expected_reaction).max()
     )
-    sigma = NeoHookean(lam=LAM, mu=MU).cauchy_stress(F[None], np.array([LAM]), np.array([MU]))[0]
+    sigma = cauchy_closed_form(F)
     np.testing.assert_allclose(res.stress, np.broadcast_to(sigma, res.stress.shape), atol=RTOL * MU)
 
 

@@ -55,6 +55,9 @@ def test_needle_and_support_forces_balance(default_run, problem):
         assert s.axial_force_N == pytest.approx(float(s.needle_force_N @ v), abs=1e-12)
     forces = np.array([s.axial_force_N for s in default_run.steps])
     assert forces[-1] > 2.0 and forces.max() < 30.0  # N: clinical range is a few N to ~15 N
+    # signs: the needle pushes the tissue forward, the supports hold it back
+    assert all(s.support_force_N @ v < 0 for s in default_run.steps)
+    assert all(s.axial_force_N > 0 for s in default_run.steps)
 
 
 def test_friction_acts_and_states_are_counted(default_run):
@@ -173,3 +176,29 @@ def test_targets_keep_their_positions_across_a_relocation(problem):
                 assert np.abs(run.targets.reference - ref_before).max() < 5.0
         run.step(float(depth), 1.0)
     assert checked >= 1
+
+
+def _coarse_run(_=None):
+    from needleplan.scenario import load_scenario
+
+    sc = load_scenario(
+        None, ["mesh.element_size_mm=18", "needle.depth_mm=20", "simulation.step_mm=2"]
+    )
+    p = sc.build()
+    res = simulate_insertion(p.tissue, p.pose, p.law, p.targets, p.settings)
+    return res.targets_final, [s.axial_force_N for s in res.steps]
+
+
+def test_results_are_identical_in_a_spawned_worker_process():
+    """What a Dask or process-pool worker computes equals the in-process result, bit for bit."""
+    import multiprocessing as mp
+    import pickle
+    from concurrent.futures import ProcessPoolExecutor
+
+    here_targets, here_forces = _coarse_run()
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
+        there_targets, there_forces = pool.submit(_coarse_run).result()
+    assert np.array_equal(here_targets, there_targets)
+    assert here_forces == there_forces
+    p = Scenario.default().build()
+    assert pickle.loads(pickle.dumps(p)).pose.depth_mm == p.pose.depth_mm
