@@ -200,5 +200,8 @@ def test_results_are_identical_in_a_spawned_worker_process():
         there_targets, there_forces = pool.submit(_coarse_run).result()
     assert np.array_equal(here_targets, there_targets)
     assert here_forces == there_forces
-    p = Scenario.default().build()
-    assert pickle.loads(pickle.dumps(p)).pose.depth_mm == p.pose.depth_mm
+    p = pickle.loads(pickle.dumps(Scenario.default().build()))
+    assert p.pose.depth_mm == 55.0
+    assert not p.pose.insertion_point.flags.writeable
+    assert not p.tissue.mesh.nodes.flags.writeable
+    assert not p.tissue.mesh.node_sets["bottom"].flags.writeable

@@ -149,6 +149,16 @@ class TetMesh:
         object.__setattr__(self, "node_sets", sets)
         object.__setattr__(self, "region_names", dict(region_names or {}))
 
+    def __setstate__(self, state: dict) -> None:
+        """Unpickle (for example on a worker process) with the arrays read-only again."""
+        for key, value in state.items():
+            if isinstance(value, np.ndarray):
+                value.setflags(write=False)
+            elif key == "node_sets":
+                for arr in value.values():
+                    arr.setflags(write=False)
+            object.__setattr__(self, key, value)
+
     # ------------------------------------------------------------------ sizes
     @property
     def n_nodes(self) -> int:

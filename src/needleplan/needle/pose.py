@@ -89,6 +89,13 @@ class NeedlePose:
         object.__setattr__(self, "direction", v)
         object.__setattr__(self, "depth_mm", float(self.depth_mm))
 
+    def __setstate__(self, state: dict) -> None:
+        """Unpickle with the arrays read-only again."""
+        for key, value in state.items():
+            if isinstance(value, np.ndarray):
+                value.setflags(write=False)
+            object.__setattr__(self, key, value)
+
     @classmethod
     def from_angles(
         cls, insertion_point: ArrayLike, yaw_deg: float, pitch_deg: float, depth_mm: float
