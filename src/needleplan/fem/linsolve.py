@@ -2,7 +2,9 @@
 
 ``"scipy"`` (default, SuperLU, always available) and ``"pardiso"`` (MKL via the optional
 ``pypardiso`` package: ``pip install needleplan[fast]``). Register your own with
-``register_linear_solver(name, factory)``, where ``factory(A) -> solve``.
+``register_linear_solver(name, factory)``, where ``factory(A) -> solve``. Registrations live in
+the process that makes them: for work in spawned worker processes (``needleplan reproduce``,
+Dask), register at import time of a module that the workers import too.
 """
 
 from __future__ import annotations
