@@ -192,3 +192,44 @@ def test_angle_changes_wrap_around():
         np.array([0, 0, 179.5, -179.9, 50.0]), np.array([0, 0, -179.5, 179.9, 50.0])
     )
     np.testing.assert_allclose(d, [0, 0, 1.0, -0.2, 0.0], atol=1e-9)
+
+
+def _jump_model(targets):
+    """Targets pushed 2 mm up when the entry is below z = 31 mm, 2 mm down otherwise."""
+
+    def simulate(pose):
+        dz = 2.0 if pose.insertion_point[2] < 31.0 else -2.0
+        return targets + np.array([0.0, -3.0, dz])
+
+    return simulate
+
+
+def test_damping_settles_a_map_with_a_jump_that_the_paper_iteration_cycles_on():
+    targets = np.array([[45.0, 35.0, 30.0], [45.0, 25.0, 30.0], [45.0, 15.0, 30.0]])
+    plain = optimize_insertion(_jump_model(targets), targets, FRONT, max_iterations=12)
+    assert plain.stop_reason == "cycle"
+    damped = optimize_insertion(
+        _jump_model(targets), targets, FRONT, max_iterations=12, damping=True
+    )
+    assert damped.converged and len(damped.iterations) < 12
+    # it settles next to the jump (z_s = 31 mm): the step halves on each reversal, 2 -> 1 -> 0.5
+    z = [it.parameters[1] for it in damped.iterations]
+    assert z == pytest.approx([30.0, 32.0, 30.0])
+    assert damped.final.error_mm < max(it.error_mm for it in damped.iterations)
+
+
+def test_damping_reaches_the_same_fixed_point_on_a_smooth_model():
+    targets = np.array([[45.0, 35.0, 30.0], [45.0, 25.0, 30.0], [45.0, 15.0, 30.0]])
+    base = targets + np.array([[0.5, -4.0, -1.0], [1.0, -5.0, -2.0], [1.5, -6.0, -3.0]])
+    G = np.array([[0.2, 0.05], [0.0, 0.0], [-0.1, 0.3]])
+
+    def simulate(pose):
+        return base + G @ (pose.insertion_point[[0, 2]] - np.array([45.0, 30.0]))
+
+    kw = dict(tolerance_rel=1e-9, min_step_mm=1e-9, min_step_deg=1e-9, max_iterations=80)
+    a = optimize_insertion(simulate, targets, FRONT, **kw)
+    b = optimize_insertion(simulate, targets, FRONT, damping=True, **kw)
+    assert a.converged and b.converged
+    np.testing.assert_allclose(
+        b.final.pose.insertion_point, a.final.pose.insertion_point, atol=1e-6
+    )

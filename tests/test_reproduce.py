@@ -74,6 +74,8 @@ def test_reduced_reproduce_writes_the_report(reduced):
         plan_error = errors[-1] if s["converged"] else min(errors)
         assert s["last_error_mm"] == pytest.approx(plan_error)
     assert [s["set"] for s in data["linear"]] == [5, 9]
+    assert [s["set"] for s in data["paper_rule"]] == [5, 9]  # the undamped comparison
+    assert "(d) The paper's exact update" in (out / "comparison.md").read_text()
     assert data["nelder_mead"][0]["n_simulations"] <= 9
     for name in (
         "table2.md",

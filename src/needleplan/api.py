@@ -67,5 +67,6 @@ def plan(
         min_step_mm=opt.min_step_mm,
         min_step_deg=opt.min_step_deg,
         callback=callback,
+        damping=opt.adaptive_damping,
     )
     return result, problem

@@ -309,6 +309,7 @@ class OptimizerConfig(_Model):
     min_step_mm: NonNegFloat = 0.1
     min_step_deg: NonNegFloat = 0.1
     front_y_mm: float | None = None  # insertion surface y = front_y_mm (default: the mesh's max y)
+    adaptive_damping: bool = True  # halve the step when it reverses (beyond the paper)
 
 
 class OutputConfig(_Model):

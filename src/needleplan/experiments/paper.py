@@ -3,7 +3,9 @@
 Each task (one target set with one method) is a pure function of picklable inputs, run in a
 process pool with one BLAS thread per worker. Methods:
 
-- ``linefit``: the paper's optimizer on the neo-Hookean tissue (Tables II and III);
+- ``linefit``: the paper's optimizer on the neo-Hookean tissue (Tables II and III), with our
+  adaptive damping when the scenario asks for it (the default);
+- ``paper-rule``: the same with the paper's exact, undamped update;
 - ``linear``: the same optimizer on the linear-elastic tissue model, whose plan is then
   evaluated in the neo-Hookean tissue (the paper's argument for the non-linear model);
 - ``nelder-mead``: scipy's derivative-free Nelder-Mead on the same five parameters and the same
@@ -21,12 +23,13 @@ from typing import Any
 import numpy as np
 
 from needleplan.insertion import InsertionError, simulate_insertion
-from needleplan.needle.pose import NeedlePose, direction_from_angles
+from needleplan.needle.pose import NeedlePose
 from needleplan.planning.linefit import (
     FrontPlane,
     PlanIteration,
     initial_pose,
     optimize_insertion,
+    pose_from_parameters,
     pose_parameters,
     target_error,
 )
@@ -99,13 +102,6 @@ def _simulator(sc: Scenario, targets: np.ndarray, model: str | None = None) -> C
     return simulate
 
 
-def _pose_of(params: np.ndarray, plane: FrontPlane) -> NeedlePose:
-    xs, zs, yaw, pitch, depth = (float(p) for p in params)
-    point = plane.point + xs * plane.axes[0] + zs * plane.axes[1]
-    point = point - ((point - plane.point) @ plane.normal) * plane.normal
-    return NeedlePose(point, direction_from_angles(yaw, pitch), max(depth, 1.0))
-
-
 def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Run one task; returns a JSON-ready dictionary. Pure, apart from ``report`` messages."""
     from threadpoolctl import threadpool_limits
@@ -121,7 +117,7 @@ def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None)
 
     with threadpool_limits(limits=1):
         opt = sc.optimizer
-        if task.method in ("linefit", "linear"):
+        if task.method in ("linefit", "linear", "paper-rule"):
             model = "linear" if task.method == "linear" else None
             simulate = _simulator(sc, targets, model)
             done: list[PlanIteration] = []
@@ -139,6 +135,7 @@ def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None)
                 min_step_mm=opt.min_step_mm,
                 min_step_deg=opt.min_step_deg,
                 callback=on_iteration,
+                damping=opt.adaptive_damping and task.method != "paper-rule",
             )
             final = res.final
             out: dict[str, Any] = {
@@ -170,7 +167,7 @@ def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None)
 
             def objective(p: np.ndarray) -> float:
                 try:
-                    pose = _pose_of(p, plane)
+                    pose = pose_from_parameters(p, plane)
                     err = target_error(pose, simulate(pose))
                 except (InsertionError, ValueError) as exc:
                     log.debug("infeasible pose %s: %s", p, exc)
@@ -193,7 +190,7 @@ def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None)
                 },
             )
             best_p, best_e = min(evals, key=lambda pe: pe[1])
-            pose = _pose_of(np.array(best_p), plane)
+            pose = pose_from_parameters(np.array(best_p), plane)
             out = {
                 "set": task.set_id,
                 "method": task.method,

@@ -7,11 +7,12 @@ Files written (all in one output directory, staged so that a failed run writes n
   ``last_error_mm`` (error of the plan: the last simulation when converged, else the best),
   ``insertion_point``, ``yaw_deg``, ``pitch_deg``, ``depth_mm`` (the plan), ``converged``,
   ``stop_reason`` (converged, cycle, iteration limit), ``history`` (every simulation)),
-  ``linear`` and ``nelder_mead`` (the comparisons), ``paper`` (the published values),
+  ``linear``, ``nelder_mead`` and ``paper_rule`` (the comparisons), ``paper`` (the published
+  values),
   ``wall_time_s``, ``scenario``;
 - ``table2.md``, ``table3.md``: our Tables II and III beside the paper's;
 - ``comparison.md``: no compensation vs optimized, Nelder-Mead vs the paper's method, linear vs
-  neo-Hookean tissue model;
+  neo-Hookean tissue model, the paper's undamped update vs our adaptive damping;
 - ``fig4_set5.png`` (iterations of set 5 in 3D), ``fig4_setN_views.png`` (side and top views of
   every set's iterations), ``fig5_target_grid.png``, ``error_history.png``.
 """
@@ -58,6 +59,8 @@ def build_tasks(
     raw = scenario.model_dump(mode="json")
     tasks = [Task(s, "nelder-mead", raw, max_evaluations) for s in baseline_sets]
     tasks += [Task(s, "linefit", raw) for s in sets]
+    if scenario.optimizer.adaptive_damping:
+        tasks += [Task(s, "paper-rule", raw) for s in sets]
     if compare_linear:
         tasks += [Task(s, "linear", raw) for s in sets]
     return tasks
@@ -110,7 +113,7 @@ def run_reproduction(
     results = run_tasks(tasks, workers, progress)
     by = {
         m: sorted((r for r in results if r["method"] == m), key=lambda r: r["set"])
-        for m in ("linefit", "linear", "nelder-mead")
+        for m in ("linefit", "linear", "nelder-mead", "paper-rule")
     }
     sets_out = []
     for r in by["linefit"]:
@@ -137,6 +140,7 @@ def run_reproduction(
         "sets": sets_out,
         "linear": by["linear"],
         "nelder_mead": by["nelder-mead"],
+        "paper_rule": by["paper-rule"],
         "paper": {
             "table2": {
                 str(k): dict(zip(("iterations", "first_error_mm", "last_error_mm"), v, strict=True))
@@ -258,6 +262,28 @@ def comparison_markdown(data: dict[str, Any]) -> str:
             f"| {lin['error_in_neo_hookean_mm']:.2f} | {dist:.2f} | {ang:.2f} "
             f"| {abs(lin['depth_mm'] - e['depth_mm']):.2f} |"
         )
+    if data.get("paper_rule"):
+        lines += [
+            "",
+            "## (d) The paper's exact update against our adaptive damping",
+            "",
+            "Damping halves the step whenever it reverses direction (docs/physics.md).",
+            "",
+            "| Set | undamped: simulations | stop | plan error mm | damped: simulations "
+            "| stop | plan error mm |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for pr in data["paper_rule"]:
+            e = lf.get(pr["set"])
+            ours = (
+                f"{e['iterations']} | {e['stop_reason']} | {e['last_error_mm']:.2f}"
+                if e
+                else "- | - | -"
+            )
+            lines.append(
+                f"| {pr['set']} | {pr['n_simulations']} | {pr['stop_reason']} "
+                f"| {pr['last_error_mm']:.2f} | {ours} |"
+            )
     return "\n".join(lines) + "\n"
 
 

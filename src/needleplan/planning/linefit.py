@@ -34,7 +34,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from needleplan.needle.pose import NeedlePose, angles_from_direction, orthonormal_frame
+from needleplan.needle.pose import (
+    NeedlePose,
+    angles_from_direction,
+    direction_from_angles,
+    orthonormal_frame,
+)
 
 Array = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -137,6 +142,14 @@ def initial_pose(targets: ArrayLike, plane: FrontPlane) -> NeedlePose:
     return pose_from_line(point, direction, t, plane)
 
 
+def pose_from_parameters(params: ArrayLike, plane: FrontPlane) -> NeedlePose:
+    """The pose of a parameter vector (x_s, z_s, yaw, pitch, depth): mm, mm, deg, deg, mm."""
+    xs, zs, yaw, pitch, depth = (float(p) for p in np.asarray(params, dtype=np.float64))
+    point = plane.point + xs * plane.axes[0] + zs * plane.axes[1]
+    point = point - ((point - plane.point) @ plane.normal) * plane.normal
+    return NeedlePose(point, direction_from_angles(yaw, pitch), max(depth, 1e-3))
+
+
 def pose_parameters(pose: NeedlePose, plane: FrontPlane) -> Array:
     """The parameter vector (x_s, z_s, yaw, pitch, depth): mm, mm, deg, deg, mm."""
     xs, zs = plane.coordinates(pose.insertion_point)
@@ -151,6 +164,16 @@ def parameter_change(old: Array, new: Array) -> Array:
     return d
 
 
+def _tolerance_scale(
+    new: Array, tolerance_rel: float, min_step_mm: float, min_step_deg: float
+) -> Array:
+    """Per-component tolerance (5,) of the stop rule at parameters ``new``."""
+    depth = abs(float(new[4]))
+    length_tol = max(tolerance_rel * depth, min_step_mm)
+    angle_tol = np.maximum(tolerance_rel * np.abs(np.asarray(new[2:4], float)), min_step_deg)
+    return np.array([length_tol, length_tol, angle_tol[0], angle_tol[1], length_tol])
+
+
 def parameters_converged(
     old: Array, new: Array, tolerance_rel: float, min_step_mm: float, min_step_deg: float
 ) -> bool:
@@ -160,10 +183,7 @@ def parameters_converged(
     length in the tissue: independent of where the origin is), angles with ``tolerance_rel``
     times their own magnitude; ``min_step_mm`` and ``min_step_deg`` are floors.
     """
-    depth = abs(float(new[4]))
-    length_tol = max(tolerance_rel * depth, min_step_mm)
-    angle_tol = np.maximum(tolerance_rel * np.abs(np.asarray(new[2:4], float)), min_step_deg)
-    scale = np.array([length_tol, length_tol, angle_tol[0], angle_tol[1], length_tol])
+    scale = _tolerance_scale(new, tolerance_rel, min_step_mm, min_step_deg)
     return bool(np.all(np.abs(parameter_change(old, new)) <= scale))
 
 
@@ -267,6 +287,7 @@ def optimize_insertion(
     min_step_deg: float = 0.1,
     start: NeedlePose | None = None,
     callback: Callable[[PlanIteration], None] | None = None,
+    damping: bool = False,
 ) -> PlanResult:
     """Run the paper's optimizer.
 
@@ -282,6 +303,10 @@ def optimize_insertion(
     max_iterations : simulations at most
     start : optional first pose (default: step 1 of the paper)
     callback : called with each PlanIteration
+    damping : adaptive damping (beyond the paper): the next pose is p + w (proposal - p), with
+        w = 1 halved (down to 1/16) whenever the step reverses its direction (scaled by the
+        stop-rule tolerances); the stop rule then applies to the damped step. Off, the
+        iteration is exactly the paper's.
 
     Returns
     -------
@@ -294,6 +319,8 @@ def optimize_insertion(
     history: list[PlanIteration] = []
     converged = False
     reason = "iteration limit"
+    weight = 1.0
+    last_step: Array | None = None
     for k in range(max_iterations):  # noqa: B007
         displaced = np.asarray(simulate(pose), dtype=np.float64).reshape(t0.shape)
         params = pose_parameters(pose, plane)
@@ -316,6 +343,19 @@ def optimize_insertion(
         log.debug("iteration %d: error %.3f mm, change %s", k + 1, it.error_mm, change)
         if callback is not None:
             callback(it)
+        if damping:
+            scale = _tolerance_scale(nxt, tolerance_rel, min_step_mm, min_step_deg)
+            if last_step is not None and float((change / scale) @ (last_step / scale)) < 0:
+                weight = max(weight / 2.0, 1.0 / 16.0)
+            step = weight * change
+            last_step = change
+            target = params + step
+            if parameters_converged(params, target, tolerance_rel, min_step_mm, min_step_deg):
+                converged = True
+                reason = "converged"
+                break
+            pose = pose_from_parameters(target, plane)
+            continue
         if parameters_converged(params, nxt, tolerance_rel, min_step_mm, min_step_deg):
             converged = True
             reason = "converged"
