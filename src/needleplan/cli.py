@@ -10,7 +10,7 @@ import json
 import logging
 import sys
 import time
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Annotated
 
@@ -123,13 +123,10 @@ def simulate(
         base = scenario.parent if scenario else None
         prog, update = _progress(sc.needle.depth_mm, sc.simulation.step_mm, quiet)
         t0 = time.perf_counter()
-        if prog is not None:
-            with prog:
-                result, problem = run_simulation(
-                    sc, base_dir=base, keep_frames=sc.output.time_series, progress=update
-                )
-        else:
-            result, problem = run_simulation(sc, base_dir=base, keep_frames=sc.output.time_series)
+        with prog or nullcontext():
+            result, problem = run_simulation(
+                sc, base_dir=base, keep_frames=sc.output.time_series, progress=update
+            )
         wall = time.perf_counter() - t0
         with staged_directory(out_dir) as stage:
             write_insertion_outputs(
@@ -241,16 +238,13 @@ def optimize(
                     f"force {rec.axial_force_N:5.2f} N"
                 )
 
-        if status is not None:
-            with status:
-                result, problem = run_plan(
-                    sc,
-                    base_dir=scenario.parent if scenario else None,
-                    callback=on_iteration,
-                    progress=on_step,
-                )
-        else:
-            result, problem = run_plan(sc, base_dir=scenario.parent if scenario else None)
+        with status or nullcontext():
+            result, problem = run_plan(
+                sc,
+                base_dir=scenario.parent if scenario else None,
+                callback=on_iteration,
+                progress=on_step,
+            )
         data = _plan_dict(result)
         data["wall_time_s"] = time.perf_counter() - t0
         data["scenario"] = sc.model_dump(mode="json")
@@ -347,18 +341,7 @@ def reproduce(
             prog.update(rows[key], info=info)
 
         console.print(f"Running {n_tasks} tasks on {workers or 'all'} cores ...")
-        if prog is not None:
-            with prog:
-                data = run_reproduction(
-                    sc,
-                    sets=set_list,
-                    baseline_sets=base_list,
-                    compare_linear=linear,
-                    max_evaluations=max_evaluations,
-                    workers=workers,
-                    progress=report,
-                )
-        else:
+        with prog or nullcontext():
             data = run_reproduction(
                 sc,
                 sets=set_list,
@@ -366,6 +349,7 @@ def reproduce(
                 compare_linear=linear,
                 max_evaluations=max_evaluations,
                 workers=workers,
+                progress=report if prog is not None else None,
             )
         with staged_directory(out_dir) as stage:
             write_report(data, stage)

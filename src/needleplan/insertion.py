@@ -138,7 +138,7 @@ class StepRecord:
 
 
 @dataclass
-class Frame:
+class StepState:
     """Full state after one step (kept when ``InsertionSettings.keep_frames``)."""
 
     depth_mm: float
@@ -176,7 +176,7 @@ class InsertionResult:
     displacement: Array
     node_state: NDArray[np.int64]
     puncture_depth_mm: float | None
-    frames: list[Frame] = field(default_factory=list)
+    frames: list[StepState] = field(default_factory=list)
 
     @property
     def max_force_N(self) -> float:
@@ -396,8 +396,8 @@ class _Insertion:
             targets=self.targets.positions(self.X + self.u, self.tets),
         )
 
-    def frame(self, depth: float) -> Frame:
-        return Frame(
+    def frame(self, depth: float) -> StepState:
+        return StepState(
             depth_mm=float(depth),
             reference_nodes=self.X.copy(),
             displacement=self.u.copy(),
@@ -444,7 +444,7 @@ def simulate_insertion(
     targets_initial = run.targets.positions(run.X + run.u, run.tets)
     run.enter()
     steps: list[StepRecord] = []
-    frames: list[Frame] = [run.frame(0.0)] if st.keep_frames else []
+    frames: list[StepState] = [run.frame(0.0)] if st.keep_frames else []
     previous = 0.0
     for k, depth in enumerate(depth_schedule(pose.depth_mm, st.step_mm)):
         try:

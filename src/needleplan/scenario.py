@@ -335,8 +335,7 @@ class Scenario(_Model):
     @classmethod
     def default(cls) -> Scenario:
         """The embedded default scenario (the paper's set 5)."""
-        text = resources.files("needleplan.data").joinpath("default.toml").read_text("utf-8")
-        return cls.model_validate(tomllib.loads(text))
+        return cls.model_validate(default_raw())
 
     def build(self, base_dir: Path | None = None, keep_frames: bool = False) -> Problem:
         """Create the simulation objects (meshes a phantom or reads the mesh file)."""

@@ -11,7 +11,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from needleplan.errors import ElementInversionError, MeshError
+from needleplan.errors import MeshError
 from needleplan.fem.materials import Material, jacobian
 
 Array = NDArray[np.float64]
@@ -123,17 +123,3 @@ class Assembler:
     def cauchy_stress(self, u: Array) -> Array:
         """Element Cauchy stress (m, 3, 3) MPa."""
         return self.material.cauchy_stress(self.deformation_gradient(u), self.lam, self.mu)
-
-    def min_jacobian(self, u: Array) -> float:
-        """Smallest element J = det F for displacements u (n, 3)."""
-        return float(self.jacobians(u).min())
-
-    def check_admissible(self, u: Array) -> None:
-        """Raise ElementInversionError if any element has J <= 0."""
-        J = self.jacobians(u)
-        if np.any(J <= 0):
-            bad = np.flatnonzero(J <= 0)
-            raise ElementInversionError(
-                f"{bad.size} elements inverted (J <= 0), first: {bad[:8].tolist()}",
-                reason="inverted",
-            )
