@@ -117,6 +117,17 @@ class Material:
         """Cauchy stress (m, 3, 3) MPa."""
         raise NotImplementedError
 
+    def volumetric_measure(
+        self, F: Array, G: Array, want_second: bool
+    ) -> tuple[Array, Array, Array | None]:  # pragma: no cover
+        """Volume change theta (m,), its gradient (m, 4, 3) and Hessian (m, 4, 3, 4, 3) or None.
+
+        The volumetric energy of the law is ``lambda / 2 theta^2`` and the rest of the energy
+        is that of the same law with ``lambda = 0``; the nodal-volume element
+        (:mod:`needleplan.fem.nodal_volume`) averages theta over the elements around each node.
+        """
+        raise NotImplementedError
+
 
 @dataclass(frozen=True, eq=False)
 class NeoHookean(Material):
@@ -163,6 +174,20 @@ class NeoHookean(Material):
         c2 = lam * J * (2 * J - 1)
         return f, _isotropic_stiffness(G, s, mu, c1, c2)
 
+    def volumetric_measure(
+        self, F: Array, G: Array, want_second: bool
+    ) -> tuple[Array, Array, Array | None]:
+        """Theta = J - 1; dJ/du_ai = J s_ai; d2J/du_ai du_bk = J (s_ai s_bk - s_ak s_bi)."""
+        Finv, J = inverse_and_determinant(F)
+        _check_positive(J)
+        s = np.matmul(G, Finv)
+        d = J[:, None, None] * s
+        if not want_second:
+            return J - 1.0, d, None
+        zero = np.zeros_like(J)
+        H = _isotropic_stiffness(G, s, zero, -J, J)
+        return J - 1.0, d, H
+
 
 @dataclass(frozen=True, eq=False)
 class LinearElastic(Material):
@@ -197,6 +222,13 @@ class LinearElastic(Material):
         if not want_tangent:
             return f, None
         return f, _isotropic_stiffness(G, G, mu, mu, lam)
+
+    def volumetric_measure(
+        self, F: Array, G: Array, want_second: bool
+    ) -> tuple[Array, Array, Array | None]:
+        """Theta = tr(eps) = tr F - 3, gradient G (constant), no second derivative."""
+        theta = np.trace(F, axis1=-2, axis2=-1) - 3.0
+        return theta, G.copy(), None
 
 
 def _isotropic_stiffness(G: Array, s: Array, mu: Array, c1: Array, c2: Array) -> Array:

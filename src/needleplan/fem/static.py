@@ -7,10 +7,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from needleplan.fem.assembly import Assembler
 from needleplan.fem.constraints import NodalConstraints
 from needleplan.fem.materials import Material
 from needleplan.fem.newton import EquilibriumResult, NewtonOptions, solve_equilibrium
+from needleplan.fem.nodal_volume import make_assembler
 from needleplan.mesh.tetmesh import TetMesh
 
 Array = NDArray[np.float64]
@@ -46,6 +46,7 @@ def solve_static(
     *,
     constraints: NodalConstraints | None = None,
     options: NewtonOptions | None = None,
+    element: str = "linear_tet",
 ) -> StaticResult:
     """Static equilibrium of ``mesh`` under prescribed displacements and dead nodal loads.
 
@@ -64,6 +65,9 @@ def solve_static(
     constraints : NodalConstraints, optional
         Further prescribed components (partial, in rotated frames) on other nodes.
     options : NewtonOptions, optional
+    element : str
+        ``"linear_tet"`` (plain P1, the paper's) or ``"nodal_volume_tet"`` (volume change
+        averaged at the nodes: no volumetric locking, see :mod:`needleplan.fem.nodal_volume`).
 
     Returns
     -------
@@ -86,7 +90,7 @@ def solve_static(
     cons = NodalConstraints.fixed(nodes, values)
     if constraints is not None:
         cons = NodalConstraints.concatenate([cons, constraints])
-    asm = Assembler(mesh.nodes, mesh.tets, material)
+    asm = make_assembler(mesh.nodes, mesh.tets, material, element)
     eq = solve_equilibrium(asm, cons, f, options=options)
     return StaticResult(
         displacement=eq.displacement,

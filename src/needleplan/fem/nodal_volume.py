@@ -1,0 +1,179 @@
+"""Linear tets without volumetric locking: the volume change averaged over the elements at a node.
+
+Linear tetrahedra lock when the material is nearly incompressible (the paper's tissue has
+nu = 0.49, lambda / mu = 49): with one volume constraint per element and about five elements per
+node, the mesh has barely more displacement freedom than constraints and comes out too stiff.
+The averaged-nodal-volume formulation (Bonet and Burton 1998, "A simple average nodal pressure
+tetrahedral element for incompressible and nearly incompressible dynamic explicit applications")
+keeps the deviatoric part of the energy per element and evaluates the volumetric part at the
+nodes, from the volume change averaged over the elements around each node::
+
+    Pi(u) = sum_e V_e W(F_e; lambda = 0) + sum_g V_g lambda_g / 2 theta_g^2,
+    theta_g = (1 / V_g) sum_{(e, a) in g} (V_e / 4) theta_e,    V_g = sum_{(e, a) in g} V_e / 4
+
+``theta_e`` is the law's volume measure (``J - 1`` for the neo-Hookean law of the paper, whose
+volumetric energy is ``lambda / 2 (J - 1)^2``; ``tr eps`` for linear elasticity). A group ``g``
+is one node together with one material (elements with the same lambda), so a node on the
+prostate interface averages each side separately and the two regions keep their own bulk
+moduli. The energy is exact for homogeneous deformations (every theta equal), so every
+closed-form homogeneous solution is reproduced exactly, as with plain linear tets.
+
+The internal force stays element-local (``V_e pbar_e dtheta_e``, ``pbar_e`` the mean of the
+nodal pressures ``lambda_g theta_g`` of the element's corners); the tangent gains the term
+``sum_g (lambda_g / V_g) b_g b_g^T`` that couples the nodes around a node (two rings of the mesh
+graph), assembled as ``B^T diag(lambda / V) B`` from a fixed pattern of ``B``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from needleplan.fem.assembly import Assembler
+from needleplan.fem.materials import Material
+
+Array = NDArray[np.float64]
+
+
+class NodalVolumeAssembler(Assembler):
+    """Assembler of the averaged-nodal-volume linear tet (same interface as :class:`Assembler`).
+
+    Parameters
+    ----------
+    nodes : array (n, 3)
+        Reference coordinates, mm.
+    tets : array of int (m, 4)
+        Positively oriented connectivity.
+    material : Material
+        A law that provides :meth:`Material.volumetric_measure` (neo-Hookean, linear).
+    """
+
+    def __init__(self, nodes: Array, tets: NDArray[np.int64], material: Material) -> None:
+        super().__init__(nodes, tets, material)
+        self._zero = np.zeros_like(self.lam)
+        # groups: (node, material) pairs
+        _, material_id = np.unique(self.lam, return_inverse=True)
+        n_mat = int(material_id.max(initial=0)) + 1
+        keys = self.tets * n_mat + material_id[:, None]
+        group_keys, corner_group = np.unique(keys.ravel(), return_inverse=True)
+        self.corner_group = corner_group.reshape(self.tets.shape)  # (m, 4)
+        self.n_groups = int(group_keys.size)
+        self.group_lam = np.zeros(self.n_groups)
+        self.group_lam[self.corner_group] = self.lam[:, None]
+        self._build_b_pattern()
+        self._group_volumes()
+
+    def set_reference(self, nodes: Array) -> None:
+        """Set (or move) the reference coordinates (n, 3) mm."""
+        super().set_reference(nodes)
+        if hasattr(self, "corner_group"):
+            self._group_volumes()
+
+    def _group_volumes(self) -> None:
+        w = np.repeat(self.V / 4.0, 4)
+        self.group_volume = np.bincount(
+            self.corner_group.ravel(), weights=w, minlength=self.n_groups
+        )
+
+    def _build_b_pattern(self) -> None:
+        # B[g, dof] = sum over corners (e, a) of group g of V_e / 4 * dtheta_e / du_dof
+        m = self.tets.shape[0]
+        rows = np.repeat(self.corner_group.reshape(m, 4), 12, axis=1).ravel()  # (m*4*12,)
+        cols = np.tile(self.element_dofs, (1, 4)).ravel()
+        keys = rows.astype(np.int64) * self.n_dofs + cols
+        unique, inverse = np.unique(keys, return_inverse=True)
+        self._b_map = inverse.reshape(-1)
+        self._b_nnz = unique.size
+        self._b_indices = (unique % self.n_dofs).astype(np.int32)
+        counts = np.bincount(unique // self.n_dofs, minlength=self.n_groups)
+        self._b_indptr = np.zeros(self.n_groups + 1, dtype=np.int64)
+        np.cumsum(counts, out=self._b_indptr[1:])
+
+    # ------------------------------------------------------------------ volumetric part
+    def nodal_volume_change(self, u: Array) -> Array:
+        """Averaged volume change theta_g (n_groups,) of every (node, material) group."""
+        theta, _, _ = self.material.volumetric_measure(
+            self.deformation_gradient(u), self.G, want_second=False
+        )
+        return self._average(theta)
+
+    def _average(self, theta: Array) -> Array:
+        w = np.repeat(self.V * theta / 4.0, 4)
+        return np.bincount(self.corner_group.ravel(), weights=w, minlength=self.n_groups) / (
+            self.group_volume
+        )
+
+    def _element_pressure(self, theta_g: Array) -> Array:
+        """Mean nodal pressure lambda_g theta_g over each element's corners (m,) MPa."""
+        return (self.group_lam * theta_g)[self.corner_group].mean(axis=1)
+
+    # ------------------------------------------------------------------ global quantities
+    def internal_force(self, u: Array) -> Array:
+        """Internal nodal forces (3n,) N."""
+        F = self.deformation_gradient(u)
+        f, _ = self.material.element_kernels(F, self.G, self._zero, self.mu, want_tangent=False)
+        theta, dtheta, _ = self.material.volumetric_measure(F, self.G, want_second=False)
+        pbar = self._element_pressure(self._average(theta))
+        fe = ((f + pbar[:, None, None] * dtheta) * self.V[:, None, None]).reshape(-1, 12)
+        return np.bincount(self.element_dofs.ravel(), weights=fe.ravel(), minlength=self.n_dofs)
+
+    def force_and_tangent(self, u: Array) -> tuple[Array, sp.csr_matrix]:
+        """Internal forces (3n,) N and the consistent tangent (3n, 3n) N/mm."""
+        F = self.deformation_gradient(u)
+        f, K = self.material.element_kernels(F, self.G, self._zero, self.mu, want_tangent=True)
+        assert K is not None
+        theta, dtheta, d2 = self.material.volumetric_measure(
+            F, self.G, want_second=self.material.nonlinear
+        )
+        theta_g = self._average(theta)
+        pbar = self._element_pressure(theta_g)
+        fe = ((f + pbar[:, None, None] * dtheta) * self.V[:, None, None]).reshape(-1, 12)
+        force = np.bincount(self.element_dofs.ravel(), weights=fe.ravel(), minlength=self.n_dofs)
+        Ke = K.reshape(-1, 144)
+        if d2 is not None:
+            Ke = Ke + pbar[:, None] * d2.reshape(-1, 144)
+        Ke = Ke * self.V[:, None]
+        data = np.bincount(self._coo_to_csr, weights=Ke.ravel(), minlength=self._nnz)
+        local = sp.csr_matrix(
+            (data, self._indices, self._indptr), shape=(self.n_dofs, self.n_dofs), copy=False
+        )
+        b_vals = (dtheta.reshape(-1, 1, 12) * (self.V / 4.0)[:, None, None]).repeat(4, axis=1)
+        b_data = np.bincount(self._b_map, weights=b_vals.ravel(), minlength=self._b_nnz)
+        B = sp.csr_matrix(
+            (b_data, self._b_indices, self._b_indptr), shape=(self.n_groups, self.n_dofs)
+        )
+        scale = sp.diags(self.group_lam / self.group_volume)
+        coupling = (B.T @ (scale @ B)).tocsr()
+        return force, (local + coupling).tocsr()
+
+    def strain_energy(self, u: Array) -> float:
+        """Total stored energy (mJ = N mm)."""
+        F = self.deformation_gradient(u)
+        dev = float(np.dot(self.material.energy_density(F, self._zero, self.mu), self.V))
+        theta, _, _ = self.material.volumetric_measure(F, self.G, want_second=False)
+        theta_g = self._average(theta)
+        return dev + float(np.sum(0.5 * self.group_lam * self.group_volume * theta_g**2))
+
+    def cauchy_stress(self, u: Array) -> Array:
+        """Element Cauchy stress (m, 3, 3) MPa: deviatoric part plus the averaged pressure."""
+        F = self.deformation_gradient(u)
+        sigma = self.material.cauchy_stress(F, self._zero, self.mu)
+        theta, _, _ = self.material.volumetric_measure(F, self.G, want_second=False)
+        pbar = self._element_pressure(self._average(theta))
+        return sigma + pbar[:, None, None] * np.eye(3)
+
+
+#: Element formulations by name (scenario field ``material.element``).
+ELEMENTS = {"linear_tet": Assembler, "nodal_volume_tet": NodalVolumeAssembler}
+
+
+def make_assembler(
+    nodes: Array, tets: NDArray[np.int64], material: Material, element: str = "linear_tet"
+) -> Assembler:
+    """The assembler of the named element formulation (``linear_tet`` or ``nodal_volume_tet``)."""
+    try:
+        cls = ELEMENTS[element]
+    except KeyError:
+        raise ValueError(f"unknown element {element!r}; known: {sorted(ELEMENTS)}") from None
+    return cls(nodes, tets, material)

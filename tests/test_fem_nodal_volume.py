@@ -1,0 +1,150 @@
+"""The averaged-nodal-volume tet: derivatives, homogeneous closed forms, and no volumetric locking.
+
+The locking test is Lame's thick-walled tube under internal pressure (plane strain), whose radial
+displacement is known in closed form; at nu = 0.49 plain linear tets come out too stiff, the
+nodal-volume tets do not, and at nu = 0.3 (no locking) the two agree.
+"""
+
+import numpy as np
+import pytest
+
+import needleplan as npl
+from conftest import box_mesh
+from needleplan.fem import LinearElastic, NeoHookean, NodalConstraints
+from needleplan.fem.materials import lame_from_young_poisson
+from needleplan.fem.nodal_volume import NodalVolumeAssembler
+from needleplan.mesh.tetmesh import TetMesh, signed_volumes
+
+LAM, MU = 0.98, 0.0201  # prostate, MPa
+
+
+@pytest.fixture(scope="module")
+def two_material_mesh():
+    mesh = box_mesh((3, 3, 3), (10.0, 10.0, 10.0))
+    c = mesh.centroids()
+    regions = (c[:, 0] > 5.0).astype(np.int64)
+    return TetMesh(mesh.nodes, mesh.tets, regions=regions, node_sets=mesh.node_sets)
+
+
+@pytest.mark.parametrize("law", [NeoHookean, LinearElastic])
+def test_force_is_energy_gradient_and_tangent_is_force_derivative(two_material_mesh, law, rng):
+    mesh = two_material_mesh
+    lam = np.where(mesh.regions == 1, 0.98, 0.33)
+    mu = np.where(mesh.regions == 1, 0.0201, 0.0067)
+    asm = NodalVolumeAssembler(mesh.nodes, mesh.tets, law(lam=lam, mu=mu))
+    u = rng.normal(scale=0.2, size=3 * mesh.n_nodes)
+    d = rng.normal(size=u.size)
+    eps = 1e-6
+    f, K = asm.force_and_tangent(u)
+    de = (asm.strain_energy(u + eps * d) - asm.strain_energy(u - eps * d)) / (2 * eps)
+    assert de == pytest.approx(f @ d, rel=1e-7)
+    df = (asm.internal_force(u + eps * d) - asm.internal_force(u - eps * d)) / (2 * eps)
+    assert np.linalg.norm(df - K @ d) <= 1e-7 * np.linalg.norm(K @ d)
+    assert abs(K - K.T).max() <= 1e-12 * abs(K).max()
+    # the interface nodes average each material separately: more groups than nodes
+    assert asm.n_groups > mesh.n_nodes
+
+
+def test_homogeneous_uniaxial_stretch_matches_closed_form():
+    """F = diag(l, t, t) with free lateral faces: t from the closed form, P_11 from it."""
+    mesh = box_mesh((3, 3, 3), (10.0, 10.0, 10.0))
+    l = 0.8
+    t = np.sqrt(np.roots([LAM * l**2, MU - LAM * l, -MU]).max())
+    sets = mesh.node_sets
+    mask = np.zeros((mesh.n_nodes, 3), bool)
+    values = np.zeros((mesh.n_nodes, 3))
+    mask[sets["xmin"], 0] = mask[sets["xmax"], 0] = True
+    values[sets["xmax"], 0] = 10.0 * (l - 1)
+    mask[sets["ymin"], 1] = mask[sets["zmin"], 2] = True
+    held = np.flatnonzero(mask.any(axis=1))
+    cons = NodalConstraints.components(held, mask[held], values[held])
+    res = npl.solve_static(
+        mesh,
+        NeoHookean(lam=LAM, mu=MU),
+        np.zeros(0, np.int64),
+        np.zeros((0, 3)),
+        constraints=cons,
+        element="nodal_volume_tet",
+    )
+    F = np.diag([l, t, t])
+    expected = mesh.nodes @ (F - np.eye(3)).T
+    assert np.abs(res.displacement - expected).max() < 1e-7
+    p11 = MU * (l - t**2 / l)
+    force = res.reaction[sets["xmax"], 0].sum()
+    assert force == pytest.approx(p11 * 100.0, rel=1e-7)
+
+
+def tube_mesh(nr, nt, a=10.0, b=20.0, thickness=2.0):
+    """Quarter of a thick-walled tube a <= r <= b, 0 <= theta <= 90 deg, one layer in z."""
+    box = box_mesh((nr, nt, 1), (b - a, np.pi / 2, thickness), origin=(a, 0.0, 0.0))
+    r, th, z = box.nodes.T
+    nodes = np.column_stack([r * np.cos(th), r * np.sin(th), z])
+    tets = box.tets.copy()
+    neg = signed_volumes(nodes, tets) < 0
+    tets[neg] = tets[neg][:, [0, 2, 1, 3]]
+    return TetMesh(nodes, tets), r
+
+
+def lame_tube_inner_displacement(p, a, b, young, nu):
+    """Radial displacement (mm) of the inner wall, plane strain (Lame)."""
+    return (1 + nu) * p * a**2 / (young * (b**2 - a**2)) * ((1 - 2 * nu) * a + b**2 / a)
+
+
+def tube_inner_displacement(element, nu, nr=4, nt=8):
+    young, p = 0.06, 1e-4
+    mesh, r = tube_mesh(nr, nt)
+    lam, mu = lame_from_young_poisson(young, nu)
+    x = mesh.nodes
+    tol = 1e-9
+    on_x0 = np.flatnonzero(np.abs(x[:, 0]) < tol)  # theta = 90 deg: u_x = 0
+    on_y0 = np.flatnonzero(np.abs(x[:, 1]) < tol)  # theta = 0: u_y = 0
+    mask = np.zeros((mesh.n_nodes, 3), bool)
+    mask[:, 2] = True  # plane strain
+    mask[on_x0, 0] = True
+    mask[on_y0, 1] = True
+    cons = NodalConstraints.components(np.arange(mesh.n_nodes), mask)
+    # consistent pressure loads on the inner wall (reference configuration; small strain)
+    faces = mesh.boundary_faces()
+    inner = np.all(np.abs(r[faces] - 10.0) < tol, axis=1)
+    xf = x[faces[inner]]
+    area_normal = 0.5 * np.cross(xf[:, 1] - xf[:, 0], xf[:, 2] - xf[:, 0])  # outward of body
+    forces = np.zeros((mesh.n_nodes, 3))
+    for k in range(3):
+        np.add.at(forces, faces[inner][:, k], -p * area_normal / 3.0)
+    res = npl.solve_static(
+        mesh,
+        LinearElastic(lam=lam, mu=mu),
+        np.zeros(0, np.int64),
+        np.zeros((0, 3)),
+        forces=forces,
+        constraints=cons,
+        element=element,
+    )
+    ids = np.flatnonzero(np.abs(r - 10.0) < tol)
+    ur = np.einsum("ki,ki->k", res.displacement[ids, :2], x[ids, :2] / 10.0)
+    return float(ur.mean()), lame_tube_inner_displacement(p, 10.0, 20.0, young, nu)
+
+
+def test_no_volumetric_locking_at_nu_049():
+    plain, exact = tube_inner_displacement("linear_tet", 0.49)
+    nodal, _ = tube_inner_displacement("nodal_volume_tet", 0.49)
+    err_plain = abs(plain - exact) / exact
+    err_nodal = abs(nodal - exact) / exact
+    assert plain < exact  # locking: too stiff
+    assert err_nodal < 0.05
+    assert err_nodal < err_plain / 3
+
+
+def test_both_elements_agree_without_locking_at_nu_03():
+    plain, exact = tube_inner_displacement("linear_tet", 0.3)
+    nodal, _ = tube_inner_displacement("nodal_volume_tet", 0.3)
+    assert abs(plain - exact) / exact < 0.05
+    assert abs(nodal - exact) / exact < 0.05
+    assert abs(plain - nodal) / exact < 0.05
+
+
+def test_mesh_refinement_converges_nodal_volume_tube():
+    """Error falls under refinement (halving the element size at least halves it)."""
+    coarse, exact = tube_inner_displacement("nodal_volume_tet", 0.49, nr=2, nt=4)
+    fine, _ = tube_inner_displacement("nodal_volume_tet", 0.49, nr=4, nt=8)
+    assert abs(fine - exact) < 0.5 * abs(coarse - exact)
