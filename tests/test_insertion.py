@@ -1,4 +1,4 @@
-"""Insertion simulation against independent facts (issue: physics checks of the needle model)."""
+"""The paper's nodal needle model (interaction="nodal") against independent facts."""
 
 import numpy as np
 import pytest
@@ -9,15 +9,19 @@ from needleplan.mesh.tetmesh import TetMesh, signed_volumes
 from needleplan.needle import NeedlePose, NodeState, StickSlipLaw
 from needleplan.scenario import Scenario
 
+PAPER = ['material.element="linear_tet"', 'interaction.model="nodal"']
+
 
 @pytest.fixture(scope="module")
 def problem():
-    return Scenario.default().build()
+    from needleplan.scenario import load_scenario
+
+    return load_scenario(None, PAPER).build()
 
 
 @pytest.fixture(scope="module")
 def default_run(problem):
-    settings = InsertionSettings(step_mm=1.0, keep_frames=True)
+    settings = InsertionSettings(step_mm=1.0, keep_frames=True, interaction="nodal")
     return simulate_insertion(problem.tissue, problem.pose, problem.law, problem.targets, settings)
 
 
@@ -113,7 +117,13 @@ def test_rigid_motion_of_the_whole_problem_moves_the_result(problem, default_run
     pose = NeedlePose(
         Q @ problem.pose.insertion_point + shift, Q @ problem.pose.direction, problem.pose.depth_mm
     )
-    res = simulate_insertion(tissue, pose, problem.law, problem.targets @ Q.T + shift)
+    res = simulate_insertion(
+        tissue,
+        pose,
+        problem.law,
+        problem.targets @ Q.T + shift,
+        InsertionSettings(interaction="nodal"),
+    )
     np.testing.assert_allclose(
         res.targets_final, default_run.targets_final @ Q.T + shift, atol=1e-8
     )
@@ -122,14 +132,22 @@ def test_rigid_motion_of_the_whole_problem_moves_the_result(problem, default_run
 
 def test_halving_the_step_changes_final_targets_by_less_than_0_1_mm(problem, default_run):
     res = simulate_insertion(
-        problem.tissue, problem.pose, problem.law, problem.targets, InsertionSettings(step_mm=0.5)
+        problem.tissue,
+        problem.pose,
+        problem.law,
+        problem.targets,
+        InsertionSettings(step_mm=0.5, interaction="nodal"),
     )
     assert np.abs(res.targets_final - default_run.targets_final).max() < 0.1
 
 
 def test_results_are_deterministic(problem, default_run):
     res = simulate_insertion(
-        problem.tissue, problem.pose, problem.law, problem.targets, InsertionSettings(step_mm=1.0)
+        problem.tissue,
+        problem.pose,
+        problem.law,
+        problem.targets,
+        InsertionSettings(step_mm=1.0, interaction="nodal"),
     )
     assert np.array_equal(res.targets_final, default_run.targets_final)
     assert [s.axial_force_N for s in res.steps] == [s.axial_force_N for s in default_run.steps]
@@ -156,7 +174,11 @@ def test_targets_keep_their_positions_across_a_relocation(problem):
     from needleplan.insertion import _Insertion
 
     run = _Insertion(
-        problem.tissue, problem.pose, problem.law, problem.targets, InsertionSettings()
+        problem.tissue,
+        problem.pose,
+        problem.law,
+        problem.targets,
+        InsertionSettings(interaction="nodal"),
     )
     run.enter()
     checked = 0
@@ -182,7 +204,7 @@ def _coarse_run(_=None):
     from needleplan.scenario import load_scenario
 
     sc = load_scenario(
-        None, ["mesh.element_size_mm=18", "needle.depth_mm=20", "simulation.step_mm=2"]
+        None, ["mesh.element_size_mm=18", "needle.depth_mm=20", "simulation.step_mm=2", *PAPER]
     )
     p = sc.build()
     res = simulate_insertion(p.tissue, p.pose, p.law, p.targets, p.settings)

@@ -24,10 +24,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from needleplan.errors import NeedleplanError, SolverError
-from needleplan.fem.assembly import Assembler
 from needleplan.fem.constraints import NodalConstraints
 from needleplan.fem.materials import Material
 from needleplan.fem.newton import NewtonOptions, solve_equilibrium
+from needleplan.fem.nodal_volume import ELEMENTS, make_assembler
 from needleplan.mesh.tetmesh import TetMesh
 from needleplan.needle.adapt import relocate_to_point
 from needleplan.needle.friction import NodeState, StickSlipLaw, friction_lengths, next_states
@@ -52,12 +52,16 @@ class Tissue:
     material : Material with scalar or per-element (m,) Lame parameters (MPa)
     fixed_nodes : (k,) int, nodes held in all three directions
     supports : NodalConstraints, optional further supports (rollers, partial faces)
+    element : ``"nodal_volume_tet"`` (volume change averaged at the nodes, no volumetric
+        locking) or ``"linear_tet"`` (plain P1, the paper's); see
+        :mod:`needleplan.fem.nodal_volume`
     """
 
     mesh: TetMesh
     material: Material
     fixed_nodes: NDArray[np.int64]
     supports: NodalConstraints | None = None
+    element: str = "linear_tet"
 
     def __post_init__(self) -> None:
         fixed = np.unique(np.asarray(self.fixed_nodes, dtype=np.int64).reshape(-1))
@@ -65,6 +69,8 @@ class Tissue:
             raise ValueError(f"fixed_nodes must lie in 0..{self.mesh.n_nodes - 1}")
         object.__setattr__(self, "fixed_nodes", fixed)
         self.material.parameters(self.mesh.n_elements)  # checks per-element lengths
+        if self.element not in ELEMENTS:
+            raise ValueError(f"unknown element {self.element!r}; known: {sorted(ELEMENTS)}")
 
     def support_constraints(self) -> NodalConstraints:
         """All supports as one constraint set."""
@@ -91,6 +97,12 @@ class InsertionSettings:
     length_cap : cap of a node's share of needle length, in mean edge lengths
     min_dihedral_deg : quality guard of mesh adaptation
     keep_frames : keep every step's full state (for ParaView output)
+    interaction : ``"embedded"`` (contact stations on the cut, independent of the mesh, see
+        :mod:`needleplan.embedded`) or ``"nodal"`` (the paper's: mesh nodes on the needle, the
+        node nearest the tip relocated onto it)
+    contact_radius_mm : radius of the mollified tissue point of an embedded contact, mm
+    station_spacing_mm : distance between embedded contact stations along the needle, mm
+    contact_stiffness_N_per_mm2 : penalty stiffness of the embedded contact per mm of needle
     """
 
     step_mm: float = 1.0
@@ -102,8 +114,18 @@ class InsertionSettings:
     length_cap: float = 1.0
     min_dihedral_deg: float = 5.0
     keep_frames: bool = False
+    interaction: str = "embedded"
+    contact_radius_mm: float = 3.0
+    station_spacing_mm: float = 0.5
+    contact_stiffness_N_per_mm2: float = 2.0
 
     def __post_init__(self) -> None:
+        if self.interaction not in ("embedded", "nodal"):
+            raise ValueError(f"interaction must be 'embedded' or 'nodal', got {self.interaction!r}")
+        for name in ("contact_radius_mm", "station_spacing_mm", "contact_stiffness_N_per_mm2"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be > 0, got {value!r}")
         if not (np.isfinite(self.step_mm) and self.step_mm > 0):
             raise ValueError(f"step_mm must be > 0, got {self.step_mm!r}")
         if self.max_state_iterations < 1:
@@ -119,7 +141,9 @@ class StepRecord:
     ``axial_force_N`` is the force along the needle axis that the needle exerts on the tissue
     (the insertion force, N); ``needle_force_N`` (3,) the whole force vector of the needle on the
     tissue, ``support_force_N`` (3,) that of the supports (they balance: no other load acts).
-    ``targets`` (k, 3) mm are the target positions after the step.
+    ``targets`` (k, 3) mm are the target positions after the step. ``tip_force_N`` is the axial
+    force of the tip on the tissue (puncture, indentation or cutting), N. ``embedded_length_mm``
+    is the needle length inside the tissue: from the (dragged) tissue entry point to the tip, mm.
     """
 
     depth_mm: float
@@ -135,6 +159,8 @@ class StepRecord:
     relocated_node: int | None
     relocation_min_dihedral_deg: float | None
     targets: Array
+    tip_force_N: float = 0.0
+    embedded_length_mm: float = 0.0
 
 
 @dataclass
@@ -164,6 +190,8 @@ class InsertionResult:
     node_state : (n,) NodeState of every node at the end
     puncture_depth_mm : tip depth at which the front surface was punctured (None if never)
     frames : per-step states when requested
+    target_reference_drift_mm : (k,) how far each target's reference (material) position moved
+        during the insertion (mesh adaptation of the nodal model; zero for the embedded one)
     """
 
     pose: NeedlePose
@@ -177,6 +205,7 @@ class InsertionResult:
     node_state: NDArray[np.int64]
     puncture_depth_mm: float | None
     frames: list[StepState] = field(default_factory=list)
+    target_reference_drift_mm: Array = field(default_factory=lambda: np.zeros(0))
 
     @property
     def max_force_N(self) -> float:
@@ -213,7 +242,7 @@ class _Insertion:
         self.n = mesh.n_nodes
         self.u = np.zeros((self.n, 3))
         self.f = np.zeros((self.n, 3))
-        self.asm = Assembler(self.X, self.tets, tissue.material)
+        self.asm = make_assembler(self.X, self.tets, tissue.material, tissue.element)
         self.R = orthonormal_frame(pose.direction)
         self.p = pose.insertion_point
         self.v = pose.direction
@@ -380,6 +409,7 @@ class _Insertion:
             )
         nodes = self.needle_nodes()
         total = reaction[nodes].sum(axis=0) + self.f[nodes].sum(axis=0)
+        tip = self.tip_node()
         return StepRecord(
             depth_mm=float(depth),
             axial_force_N=float(total @ self.v),
@@ -394,6 +424,10 @@ class _Insertion:
             relocated_node=relocated,
             relocation_min_dihedral_deg=self.last_quality if relocated is not None else None,
             targets=self.targets.positions(self.X + self.u, self.tets),
+            tip_force_N=float(reaction[tip] @ self.v) if tip is not None else 0.0,
+            embedded_length_mm=float(depth - min(0.0, self.axial_positions(nodes, self.u).min()))
+            if self.punctured and nodes.size
+            else 0.0,
         )
 
     def frame(self, depth: float) -> StepState:
@@ -440,8 +474,14 @@ def simulate_insertion(
         If a target lies outside the tissue.
     """
     st = settings or InsertionSettings()
-    run = _Insertion(tissue, pose, law, targets, st)
+    if st.interaction == "embedded":
+        from needleplan.embedded import EmbeddedInsertion
+
+        run: Any = EmbeddedInsertion(tissue, pose, law, targets, st)
+    else:
+        run = _Insertion(tissue, pose, law, targets, st)
     targets_initial = run.targets.positions(run.X + run.u, run.tets)
+    reference_initial = run.targets.reference.copy()
     run.enter()
     steps: list[StepRecord] = []
     frames: list[StepState] = [run.frame(0.0)] if st.keep_frames else []
@@ -473,7 +513,8 @@ def simulate_insertion(
         steps=steps,
         reference_nodes=run.X.copy(),
         displacement=run.u.copy(),
-        node_state=run.state.copy(),
+        node_state=run.node_states() if st.interaction == "embedded" else run.state.copy(),
         puncture_depth_mm=run.puncture_depth,
         frames=frames,
+        target_reference_drift_mm=np.linalg.norm(run.targets.reference - reference_initial, axis=1),
     )

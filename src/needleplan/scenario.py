@@ -41,14 +41,29 @@ class _Model(BaseModel):
 
 
 # ----------------------------------------------------------------------------------- mesh
+class BandConfig(_Model):
+    """A band of fine elements along the needle direction (y) around x = x_c, z = z_c."""
+
+    centre_xz_mm: Annotated[list[FiniteFloat], Field(min_length=2, max_length=2)] = [45.0, 30.0]
+    half_width_mm: PositiveFloat = 10.0
+    element_size_mm: PositiveFloat = 5.0
+
+
 class PhantomMesh(_Model):
-    """The built-in block with an ellipsoidal prostate (deterministic BCC mesh)."""
+    """The built-in block with an ellipsoidal prostate (deterministic BCC mesh).
+
+    ``refinement`` divides every element size (the coarse one, the band's and the axial one),
+    so ``--set mesh.refinement=2`` re-runs any scenario on a mesh with half the element size.
+    """
 
     kind: Literal["phantom"] = "phantom"
     size_mm: Vec3 = [90.0, 70.0, 60.0]
     prostate_centre_mm: Vec3 = [45.0, 25.0, 30.0]
     prostate_semi_axes_mm: Vec3 = [25.0, 22.0, 20.0]
     element_size_mm: PositiveFloat = 13.0
+    axial_element_size_mm: PositiveFloat | None = None
+    band: BandConfig | None = None
+    refinement: Annotated[float, Field(gt=0, le=16, allow_inf_nan=False)] = 1.0
     snap_interface: bool = True
 
     @field_validator("size_mm", "prostate_semi_axes_mm")
@@ -68,6 +83,11 @@ class PhantomMesh(_Model):
             self.prostate_semi_axes_mm,
             element_size_mm=self.element_size_mm,
             snap_interface=self.snap_interface,
+            refinement=self.refinement,
+            band_centre_xz_mm=None if self.band is None else self.band.centre_xz_mm,
+            band_half_width_mm=10.0 if self.band is None else self.band.half_width_mm,
+            band_element_size_mm=None if self.band is None else self.band.element_size_mm,
+            axial_element_size_mm=self.axial_element_size_mm,
         )
 
 
@@ -111,6 +131,7 @@ class MaterialConfig(_Model):
     """Constitutive model and per-region parameters (the paper's Table I by default)."""
 
     model: Literal["neo-hookean", "linear"] = "neo-hookean"
+    element: Literal["nodal_volume_tet", "linear_tet"] = "nodal_volume_tet"
     regions: dict[str, RegionMaterial] = {
         "surrounding": RegionMaterial(label=0, lambda_MPa=0.33, mu_MPa=0.0067),
         "prostate": RegionMaterial(label=1, lambda_MPa=0.98, mu_MPa=0.0201),
@@ -224,8 +245,17 @@ class NeedleConfig(_Model):
 
 
 class InteractionConfig(_Model):
-    """Stick-slip friction and tip forces (per unit needle length where it says N_per_mm)."""
+    """Stick-slip friction and tip forces (per unit needle length where it says N_per_mm).
 
+    ``model = "embedded"``: contact stations on the cut, independent of the mesh
+    (:mod:`needleplan.embedded`); ``"nodal"``: the paper's mesh-node contact with node-to-tip
+    relocation.
+    """
+
+    model: Literal["embedded", "nodal"] = "embedded"
+    contact_radius_mm: Annotated[float, Field(gt=0, le=50, allow_inf_nan=False)] = 3.0
+    station_spacing_mm: Annotated[float, Field(gt=0, le=20, allow_inf_nan=False)] = 0.5
+    contact_stiffness_N_per_mm2: PositiveFloat = 2.0
     static_friction_N_per_mm: NonNegFloat = 0.4
     kinetic_friction_N_per_mm: NonNegFloat = 0.24
     puncture_force_N: NonNegFloat = 1.0
@@ -272,9 +302,16 @@ class SimulationConfig(_Model):
             raise ValueError(f"unknown linear solver {v!r}; known: {sorted(_REGISTRY)}")
         return v
 
-    def settings(self, keep_frames: bool = False) -> InsertionSettings:
-        """The InsertionSettings."""
+    def settings(
+        self, keep_frames: bool = False, interaction: InteractionConfig | None = None
+    ) -> InsertionSettings:
+        """The InsertionSettings (with the contact model of ``interaction``)."""
+        ic = interaction or InteractionConfig()
         return InsertionSettings(
+            interaction=ic.model,
+            contact_radius_mm=ic.contact_radius_mm,
+            station_spacing_mm=ic.station_spacing_mm,
+            contact_stiffness_N_per_mm2=ic.contact_stiffness_N_per_mm2,
             step_mm=self.step_mm,
             newton=NewtonOptions(
                 rtol=self.newton_rtol,
@@ -341,14 +378,14 @@ class Scenario(_Model):
         """Create the simulation objects (meshes a phantom or reads the mesh file)."""
         mesh = self.mesh.load(base_dir)
         fixed, supports = self.supports.build(mesh)
-        tissue = Tissue(mesh, self.material.build(mesh), fixed, supports)
+        tissue = Tissue(mesh, self.material.build(mesh), fixed, supports, self.material.element)
         return Problem(
             tissue=tissue,
             pose=self.needle.pose(),
             needle=self.needle.needle(),
             law=self.interaction.law(),
             targets=np.array(self.targets.points_mm, dtype=np.float64),
-            settings=self.simulation.settings(keep_frames),
+            settings=self.simulation.settings(keep_frames, self.interaction),
         )
 
 

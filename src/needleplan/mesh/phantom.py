@@ -88,16 +88,68 @@ def element_size_for_nodes(target_nodes: int, size_mm: Sequence[float] = DEFAULT
     return float(hs[int(np.argmin(err))])
 
 
+def graded_axis(
+    length: float,
+    h_coarse: float,
+    band: tuple[float, float, float] | None = None,
+    growth: float = 1.4,
+) -> NDArray[np.float64]:
+    """Cell boundaries (k + 1,) mm of [0, length]: uniform, or fine in a band and graded outside.
+
+    Parameters
+    ----------
+    length : float
+        Axis length, mm.
+    h_coarse : float
+        Cell size away from the band (``max(1, round(L / h))`` cells when there is no band), mm.
+    band : (lo, hi, h_fine), optional
+        Cells of size about ``h_fine`` in [lo, hi] (clipped to the axis); outside, sizes grow
+        geometrically by ``growth`` per cell up to ``h_coarse``, rescaled to fill each side.
+    """
+    if band is None:
+        return np.linspace(0.0, length, int(max(1, np.rint(length / h_coarse))) + 1)
+    lo, hi, h_fine = (float(b) for b in band)
+    lo, hi = max(0.0, lo), min(length, hi)
+    if hi - lo < h_fine:
+        return np.linspace(0.0, length, int(max(1, np.rint(length / min(h_fine, h_coarse)))) + 1)
+    inner = np.linspace(lo, hi, int(max(1, np.rint((hi - lo) / h_fine))) + 1)
+    h_in = (hi - lo) / (inner.size - 1)
+
+    def side(extent: float) -> NDArray[np.float64]:
+        if extent <= 1e-9 * length:
+            return np.zeros(0)
+        sizes: list[float] = []
+        h = h_in
+        while sum(sizes) < extent:
+            h = min(h * growth, max(h_coarse, h_in))
+            sizes.append(h)
+        if len(sizes) > 1 and sum(sizes) - extent > 0.5 * sizes[-1]:
+            sizes.pop()
+        widths = np.asarray(sizes) * extent / sum(sizes)
+        return np.cumsum(widths)
+
+    left = lo - side(lo)[::-1]
+    right = hi + side(length - hi)
+    axis = np.concatenate([left, inner, right])
+    axis[0], axis[-1] = 0.0, length
+    return np.unique(np.round(axis, 12))
+
+
 def _bcc_box(
-    size: NDArray[np.float64], n: NDArray[np.int64]
+    size: NDArray[np.float64],
+    n: NDArray[np.int64],
+    axes: list[NDArray[np.float64]] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.int64], int]:
-    """BCC tetrahedralization of the box [0, size] with n (3,) cells.
+    """BCC tetrahedralization of the box [0, size] with n (3,) cells (or given cell boundaries).
 
     Returns nodes (N, 3) mm, positively oriented tets (M, 4) and the number of lattice nodes
-    (corners and cell centres, which come first; boundary-face centres follow).
+    (corners and cell centres, which come first; boundary-face centres follow). With ``axes``
+    (three increasing arrays of cell boundaries) the cells are boxes of varying size.
     """
+    if axes is None:
+        axes = [np.linspace(0.0, float(size[a]), int(n[a]) + 1) for a in range(3)]
+    n = np.array([ax.size - 1 for ax in axes], dtype=np.int64)
     nx, ny, nz = (int(v) for v in n)
-    axes = [np.linspace(0.0, float(size[a]), int(n[a]) + 1) for a in range(3)]
     centres_1d = [0.5 * (ax[1:] + ax[:-1]) for ax in axes]
     corners = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     centres = np.stack(np.meshgrid(*centres_1d, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -176,6 +228,16 @@ def _bcc_box(
     return nodes, tets, n_lattice
 
 
+def _estimate_cells(length: float, h: float, band: tuple[float, float, float] | None) -> int:
+    """Cells along an axis without building it (an upper bound for graded axes)."""
+    if band is None:
+        return int(max(1, np.rint(length / h)))
+    lo, hi, hf = band
+    inner = max(0.0, min(length, hi) - max(0.0, lo))
+    graded = np.ceil(np.log(max(h / hf, 1.0)) / np.log(1.4)) + np.ceil(length / h)
+    return int(max(1.0, np.ceil(inner / hf)) + 2 * graded + 2)
+
+
 def _ellipsoid_level(
     x: NDArray[np.float64], centre: NDArray[np.float64], semi: NDArray[np.float64]
 ) -> NDArray[np.float64]:
@@ -251,6 +313,12 @@ def box_with_ellipsoid(
     semi_axes_mm: Sequence[float] = DEFAULT_SEMI_AXES_MM,
     element_size_mm: float = DEFAULT_ELEMENT_SIZE_MM,
     snap_interface: bool = True,
+    *,
+    refinement: float = 1.0,
+    band_centre_xz_mm: Sequence[float] | None = None,
+    band_half_width_mm: float = 10.0,
+    band_element_size_mm: float | None = None,
+    axial_element_size_mm: float | None = None,
 ) -> TetMesh:
     """Mesh a tissue block [0, size] with an ellipsoidal prostate region, deterministically.
 
@@ -271,6 +339,18 @@ def box_with_ellipsoid(
         2.03 mm gives 101 377 nodes and 553 904 tets in about 1 s (minimum dihedral 24.7
         degrees); see :func:`element_size_for_nodes`. BCC tets in cubic cells have dihedral
         angles of 60 and 90 degrees only.
+    refinement : float
+        Divides every element size (the coarse one, the band's and the axial one): 2 halves them.
+    band_centre_xz_mm : (x, z), optional
+        Centre of a band of fine elements along y (the needle direction): cells of
+        ``band_element_size_mm`` for ``|x - x_c| <= band_half_width_mm`` and likewise in z,
+        graded (growth 1.4 per cell) to ``element_size_mm`` outside. None: uniform mesh.
+    band_half_width_mm : float
+        Half width of the band in x and z, mm (not refined).
+    band_element_size_mm : float, optional
+        Cell size in the band, mm (default: ``element_size_mm``).
+    axial_element_size_mm : float, optional
+        Cell size along y, mm (default: ``element_size_mm``; uniform).
     snap_interface : bool
         Snap lattice nodes within :data:`SNAP_FRACTION` of the smallest cell size of the
         ellipsoid radially onto it, where every incident element keeps a positive volume and a
@@ -302,21 +382,53 @@ def box_with_ellipsoid(
         raise ValueError(
             f"element_size_mm must be a positive length in mm, got {element_size_mm!r}"
         )
-    n = _cells_per_axis(size, h)
-    count = int(_bcc_node_count(n))
-    if count > _MAX_NODES:
-        raise ValueError(
-            f"element_size_mm={h} would give {count} nodes (more than {_MAX_NODES}); "
-            f"use a larger element size"
+    r = float(refinement)
+    if not (np.isfinite(r) and r > 0):
+        raise ValueError(f"refinement must be > 0, got {refinement!r}")
+    for name, value in (
+        ("band_element_size_mm", band_element_size_mm),
+        ("axial_element_size_mm", axial_element_size_mm),
+        ("band_half_width_mm", band_half_width_mm),
+    ):
+        if value is not None and not (np.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a positive length in mm, got {value!r}")
+    h_band = (band_element_size_mm or h) / r
+    h_axial = (axial_element_size_mm or h) / r
+    h = h / r
+    if band_centre_xz_mm is None:
+        band_x = band_z = None
+    else:
+        xc, zc = (float(c) for c in band_centre_xz_mm)
+        w = float(band_half_width_mm)
+        band_x, band_z = (xc - w, xc + w, h_band), (zc - w, zc + w, h_band)
+    est = _bcc_node_count(
+        np.array(
+            [
+                _estimate_cells(size[0], h, band_x),
+                max(1, round(size[1] / h_axial)),
+                _estimate_cells(size[2], h, band_z),
+            ]
         )
-    nodes, tets, n_lattice = _bcc_box(size, n)
+    )
+    if int(est) > _MAX_NODES:
+        raise ValueError(
+            f"element_size_mm={h * r} with refinement={r} would give about {int(est)} nodes "
+            f"(more than {_MAX_NODES}); use a larger element size"
+        )
+    axes = [
+        graded_axis(float(size[0]), h, band_x),
+        graded_axis(float(size[1]), h_axial),
+        graded_axis(float(size[2]), h, band_z),
+    ]
+    n = np.array([ax.size - 1 for ax in axes], dtype=np.int64)
+    nodes, tets, n_lattice = _bcc_box(size, n, axes)
 
     tol = 1e-9 * float(size.max())
     on_boundary = np.any((nodes <= tol) | (nodes >= size - tol), axis=1)
     if snap_interface:
         movable = ~on_boundary
         movable[n_lattice:] = False
-        max_move = SNAP_FRACTION * float((size / n).min())
+        max_move = SNAP_FRACTION * float(min(np.diff(ax).min() for ax in axes))
         nodes = _snap_to_ellipsoid(nodes, tets, movable, centre, semi, max_move)
 
     centroids = nodes[tets].mean(axis=1)

@@ -1,0 +1,342 @@
+"""The embedded needle: stick-slip contact that does not depend on where mesh nodes lie.
+
+The paper couples the needle to mesh nodes (one node relocated onto the tip, shaft nodes stuck or
+slipping); on a coarse mesh only a handful of nodes ever touch the needle and every answer
+changes with the mesh. Here the needle touches the tissue through **contact stations**, material
+points of the cut placed every ``station_spacing_mm`` along the needle as the tip passes them:
+
+* a station is the mollified position (:mod:`needleplan.fem.mollifier`, radius
+  ``contact_radius_mm``) of the tissue around the point where the tip cut through, fixed in the
+  reference configuration for the rest of the insertion (the mesh is never modified, so targets
+  and stations never drift);
+* a ``STUCK`` station moves with the needle: a penalty spring (``contact_stiffness_N_per_mm2``
+  times the spacing) holds its three components at its anchor on the needle, until the axial
+  force exceeds the static threshold times the station's share of the embedded length;
+* a ``SLIP`` station stays on the needle line (the two normal components held) and feels the
+  kinetic friction times its share, along the needle's motion relative to it; it re-sticks when
+  that motion stops or reverses;
+* the shares tile the embedded length exactly (from the tissue's entry point to the tip), so the
+  total friction with every station slipping is the kinetic friction per mm times the embedded
+  length, whatever the mesh;
+* before puncture the tip indents the surface (the entry station is held at the tip) until the
+  axial force exceeds the puncture force; from then on the cutting force acts at the tip at every
+  step, on the mollified tissue there.
+
+The state machine is :func:`needleplan.needle.friction.next_states`, the same as for nodes.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import ArrayLike, NDArray
+
+from needleplan.fem.augmented import AugmentedAssembler
+from needleplan.fem.mollifier import mollified_weights
+from needleplan.fem.newton import solve_equilibrium
+from needleplan.fem.nodal_volume import make_assembler
+from needleplan.insertion import (
+    InsertionError,
+    InsertionSettings,
+    StepRecord,
+    StepState,
+    Tissue,
+)
+from needleplan.mesh.locate import PointLocator
+from needleplan.needle.friction import NodeState, StickSlipLaw, next_states
+from needleplan.needle.pose import NeedlePose
+from needleplan.needle.targets import MaterialPoints
+
+Array = NDArray[np.float64]
+log = logging.getLogger(__name__)
+
+
+def contact_lengths(axial: Array, tip: float) -> Array:
+    """Shares (k,) mm of the embedded length of stations at axial positions ``axial`` (k,) mm.
+
+    The stations split the needle between them at the midpoints; the first (the entry, the
+    smallest axial position) owns from itself, the last up to the tip; a station pushed ahead of
+    the tip owns nothing. The shares sum to ``tip - min(axial)``, the embedded length, exactly.
+    """
+    a = np.asarray(axial, dtype=np.float64)
+    if a.size == 0:
+        return np.zeros(0)
+    order = np.argsort(a, kind="stable")
+    s = a[order]
+    mids = 0.5 * (s[1:] + s[:-1])
+    lo = np.minimum(np.concatenate([[s[0]], mids]), tip)
+    hi = np.minimum(np.concatenate([mids, [max(tip, s[-1])]]), tip)
+    out = np.empty_like(s)
+    out[order] = hi - lo
+    return out
+
+
+class EmbeddedInsertion:
+    """Mutable state of one embedded-needle insertion (internal to :mod:`needleplan.insertion`)."""
+
+    def __init__(
+        self,
+        tissue: Tissue,
+        pose: NeedlePose,
+        law: StickSlipLaw,
+        targets: ArrayLike,
+        settings: InsertionSettings,
+    ) -> None:
+        self.tissue, self.pose, self.law, self.settings = tissue, pose, law, settings
+        mesh = tissue.mesh
+        self.tets = mesh.tets
+        self.X = mesh.nodes.copy()
+        self.n = mesh.n_nodes
+        self.u = np.zeros((self.n, 3))
+        self.u_prev = np.zeros((self.n, 3))  # displacement one step earlier (predictor)
+        self.asm = make_assembler(self.X, self.tets, tissue.material, tissue.element)
+        self.p = pose.insertion_point
+        self.v = pose.direction
+        self.Q = np.eye(3) - np.outer(self.v, self.v)
+        self.radius = settings.contact_radius_mm
+        self.spacing = settings.station_spacing_mm
+        self.k_station = settings.contact_stiffness_N_per_mm2 * self.spacing
+        self.reference_locator = PointLocator(self.X, self.tets)
+        self.supports = tissue.support_constraints()
+        self.targets = MaterialPoints(targets)
+        self.targets.locate(self.X, self.tets)
+        # stations
+        self.W = sp.csr_matrix((0, self.n))
+        self.centres = np.zeros((0, 3))  # reference centres of the stations, mm
+        self.state = np.zeros(0, dtype=np.int64)
+        self.anchor = np.zeros(0)  # needle coordinate of STUCK/TIP stations, mm
+        self.born = 0  # number of shaft stations born (birth positions j * spacing, j >= 1)
+        self.punctured = False
+        self.puncture_depth: float | None = None
+        self.cut_weights: sp.csr_matrix | None = None
+        self.factorization = None
+        self.f = np.zeros((self.n, 3))  # dead loads of the last converged state
+
+    # ------------------------------------------------------------------ helpers
+    def mean_positions(self, u: Array) -> Array:
+        """Mollified current positions (k, 3) mm of the stations."""
+        return self.W @ (self.X + u)
+
+    def axial(self, x: Array) -> Array:
+        return (x - self.p) @ self.v
+
+    def _reference_points(
+        self, points: Array, skip_outside: bool = False, u: Array | None = None
+    ) -> tuple[Array, Array]:
+        """Map positions (p, 3) in the configuration ``u`` (default: current) to the reference.
+
+        Returns the reference points of those inside the deformed tissue and the inside mask;
+        raises InsertionError for a point outside unless ``skip_outside``.
+        """
+        x = self.X + (self.u if u is None else u)
+        loc = PointLocator(x, self.tets)
+        elem, bary, inside = loc.locate_nearest(points, tol=1e-9)
+        if not inside.all() and not skip_outside:
+            k = int(np.flatnonzero(~inside)[0])
+            depth = float(self.axial(points[k]))
+            raise InsertionError(
+                f"the needle tip leaves the tissue at depth {depth:.2f} mm (point "
+                f"{np.round(points[k], 3).tolist()} mm is outside the deformed tissue)"
+            )
+        ref = np.einsum("pa,pai->pi", bary[inside], self.X[self.tets[elem[inside]]])
+        return ref, inside
+
+    def _add_stations(self, reference_points: Array, state: int, anchors: Array) -> None:
+        W_new = mollified_weights(self.reference_locator, reference_points, self.radius, self.n)
+        self.W = sp.vstack([self.W, W_new]).tocsr()
+        self.centres = np.concatenate([self.centres, reference_points])
+        self.state = np.concatenate([self.state, np.full(len(anchors), state, dtype=np.int64)])
+        self.anchor = np.concatenate([self.anchor, anchors])
+
+    def check_path(self) -> None:
+        """Refuse a needle whose straight path leaves the undeformed tissue before its depth."""
+        s = np.arange(self.spacing, self.pose.depth_mm + 1e-9, self.spacing)
+        if s.size == 0:
+            return
+        _, _, inside = self.reference_locator.locate_nearest(self.p + s[:, None] * self.v, tol=1e-9)
+        if not inside.all():
+            first = float(s[int(np.argmin(inside))])
+            raise InsertionError(
+                f"the needle path leaves the tissue at depth {first:.1f} mm (of "
+                f"{self.pose.depth_mm:g} mm): the tip would end outside the tissue; check the "
+                "insertion point, heading and depth"
+            )
+
+    def enter(self) -> None:
+        """The entry station: the tissue at the insertion point, held at the tip (indentation)."""
+        self.check_path()
+        try:
+            self._add_stations(self.p[None, :], NodeState.TIP, np.zeros(1))
+        except ValueError as exc:
+            raise InsertionError(
+                f"the insertion point {self.p.tolist()} mm is not on the tissue: {exc}"
+            ) from exc
+
+    def coupling(self, depth: float, shares: Array) -> tuple[sp.csr_matrix, Array, Array]:
+        """Penalty matrix A (3n, 3n), offset b (3n,) and dead loads (n, 3) for the states."""
+        k = self.state.size
+        held3 = (self.state == NodeState.STUCK) | (self.state == NodeState.TIP)
+        slip = self.state == NodeState.SLIP
+        A = sp.csr_matrix((3 * self.n, 3 * self.n))
+        b = np.zeros(3 * self.n)
+        forces = np.zeros((self.n, 3))
+        WX = self.W @ self.X
+        anchor = np.where(self.state == NodeState.TIP, depth, self.anchor)
+        goal = self.p + anchor[:, None] * self.v  # (k, 3)
+        for sel, P in ((held3, np.eye(3)), (slip, self.Q)):
+            if not sel.any():
+                continue
+            Ws = self.W[np.flatnonzero(sel)]
+            A = A + self.k_station * sp.kron(Ws.T @ Ws, P, format="csr")
+            # b = k sum_j w_j (x) P (goal_j - W_j X)
+            rhs = (goal[sel] - WX[sel]) @ P.T  # (s, 3)
+            b += self.k_station * (Ws.T @ rhs).reshape(-1)
+        if slip.any():
+            fr = self.law.kinetic_N_per_mm * shares[slip]
+            forces += self.W[np.flatnonzero(slip)].T @ (fr[:, None] * self.v[None, :])
+        if self.punctured and self.cut_weights is not None and self.law.cutting_N > 0:
+            forces += self.cut_weights.T @ (self.law.cutting_N * self.v[None, :])
+        assert k == self.W.shape[0]
+        return A.tocsr(), b, np.asarray(forces)
+
+    def station_forces(self, u: Array, depth: float) -> Array:
+        """Force (k, 3) N of the needle's springs on each station (zero for none)."""
+        xbar = self.mean_positions(u)
+        anchor = np.where(self.state == NodeState.TIP, depth, self.anchor)
+        goal = self.p + anchor[:, None] * self.v
+        gap = xbar - goal
+        held3 = (self.state == NodeState.STUCK) | (self.state == NodeState.TIP)
+        gap = np.where(held3[:, None], gap, gap @ self.Q.T)
+        return -self.k_station * gap
+
+    # ------------------------------------------------------------------ one step
+    def step(self, depth: float, delta: float) -> StepRecord:
+        st = self.settings
+        if self.punctured:
+            # stations born where the tip cuts through in this step, located in the predicted
+            # end-of-step configuration (the last step's motion extrapolated)
+            j_end = int(np.floor(depth / self.spacing + 1e-9))
+            if j_end > self.born:
+                s = self.spacing * np.arange(self.born + 1, j_end + 1)
+                pts = self.p + s[:, None] * self.v
+                ref, inside = self._reference_points(
+                    pts, skip_outside=True, u=2.0 * self.u - self.u_prev
+                )
+                if ref.shape[0]:
+                    self._add_stations(ref, NodeState.SLIP, s[inside])
+                self.born = j_end
+            tip_ref, _ = self._reference_points((self.p + depth * self.v)[None, :])
+            self.cut_weights = mollified_weights(
+                self.reference_locator, tip_ref, self.radius, self.n
+            )
+        self.anchor[self.state == NodeState.STUCK] += delta
+        self.u_prev = self.u.copy()
+        start_axial = self.axial(self.mean_positions(self.u))
+        frozen = np.zeros(self.state.size, dtype=bool)
+        newton_its = 0
+        limit_hit = True
+        passes = 0
+        reaction = np.zeros((self.n, 3))
+        forces = np.zeros((self.n, 3))
+        shares_used = contact_lengths(self.axial(self.mean_positions(self.u)), depth)
+        for passes in range(1, st.max_state_iterations + 1):  # noqa: B007
+            A, b, forces = self.coupling(depth, shares_used)
+            asm = AugmentedAssembler(self.asm, A, b)
+            eq = solve_equilibrium(
+                asm,
+                self.supports,
+                forces,
+                u_start=self.u,
+                f_start=self.f,
+                options=st.newton,
+                factorization=self.factorization,
+            )
+            self.factorization = eq.factorization
+            newton_its += eq.iterations
+            self.f = forces
+            self.u, reaction = eq.displacement.copy(), eq.reaction
+            xbar = self.mean_positions(self.u)
+            axial_now = self.axial(xbar)
+            shares = contact_lengths(axial_now, depth)
+            rel_slip = delta - (axial_now - start_axial)
+            spring = self.station_forces(self.u, depth)
+            threshold = self.law.cutting_N if self.punctured else self.law.puncture_N
+            inconsistent = abs(shares.sum() - shares_used.sum()) > 0.02 * max(shares.sum(), 1.0)
+            new = next_states(
+                self.state, spring @ self.v, shares, rel_slip, self.law, threshold, frozen=frozen
+            )
+            changed = new != self.state
+            # the friction loads use the shares at the start of each pass (they change by far
+            # less than the friction's 5 % budget within a step)
+            shares_used = shares
+            if not changed.any() and not inconsistent:
+                limit_hit = False
+                break
+            if passes == st.max_state_iterations:
+                break
+            frozen |= changed & (new == NodeState.SLIP)
+            if np.any(changed & (self.state == NodeState.TIP)) and not self.punctured:
+                self.punctured = True
+                self.puncture_depth = depth
+                # the cut starts where the indented surface is now
+                entry = float(axial_now[self.state == NodeState.TIP].min())
+                self.born = max(self.born, int(np.floor(entry / self.spacing + 1e-9)))
+                tip_ref, _ = self._reference_points((self.p + depth * self.v)[None, :])
+                self.cut_weights = mollified_weights(
+                    self.reference_locator, tip_ref, self.radius, self.n
+                )
+            restick = changed & (new == NodeState.STUCK)
+            self.anchor[restick] = axial_now[restick]
+            self.state = new
+        if limit_hit:
+            log.warning(
+                "stick-slip states still changing after %d passes at depth %.2f mm; "
+                "the step keeps the states of its last solve",
+                st.max_state_iterations,
+                depth,
+            )
+        spring = self.station_forces(self.u, depth)
+        axial_end = self.axial(self.mean_positions(self.u))
+        if self.punctured:
+            tip_force = self.law.cutting_N if self.cut_weights is not None else 0.0
+        else:
+            tip_force = float(spring[self.state == NodeState.TIP].sum(axis=0) @ self.v)
+        # whole force of the needle on the tissue: springs, friction and cutting loads
+        total = spring.sum(axis=0) + forces.sum(axis=0)
+        return StepRecord(
+            depth_mm=float(depth),
+            axial_force_N=float(total @ self.v),
+            needle_force_N=total,
+            support_force_N=reaction[self.supports.nodes].sum(axis=0),
+            n_stuck=int(np.sum(self.state == NodeState.STUCK)),
+            n_slipping=int(np.sum(self.state == NodeState.SLIP)),
+            tip_node=None,
+            newton_iterations=newton_its,
+            state_iterations=passes,
+            state_limit_hit=limit_hit,
+            relocated_node=None,
+            relocation_min_dihedral_deg=None,
+            targets=self.targets.positions(self.X + self.u, self.tets),
+            tip_force_N=float(tip_force),
+            embedded_length_mm=float(depth - axial_end.min()) if self.punctured else 0.0,
+        )
+
+    def node_states(self) -> NDArray[np.int64]:
+        """Per-node display state: the strongest station state among the stations using it."""
+        out = np.zeros(self.n, dtype=np.int64)
+        W = self.W.tocoo()
+        used = W.data > 1e-3
+        np.maximum.at(out, W.col[used], self.state[W.row[used]])
+        return out
+
+    def frame(self, depth: float) -> StepState:
+        return StepState(
+            depth_mm=float(depth),
+            reference_nodes=self.X.copy(),
+            displacement=self.u.copy(),
+            node_state=self.node_states(),
+            stress=self.asm.cauchy_stress(self.u.reshape(-1)),
+            tip=self.p + depth * self.v,
+        )

@@ -1,0 +1,43 @@
+"""An assembler plus a quadratic energy term: penalty couplings and linear springs.
+
+``AugmentedAssembler(base, A, b)`` has the energy ``Pi_base(u) + 1/2 u^T A u - b^T u`` with a
+symmetric positive semi-definite ``A`` (3n, 3n) N/mm and ``b`` (3n,) N: internal force
+``f_base(u) + A u - b`` and tangent ``K_base(u) + A``. It is what couples the tissue to a rigid
+body through penalty springs on linear functionals of the displacement (mollified point
+positions, for example); the FEM core knows nothing of what the springs stand for.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+class AugmentedAssembler:
+    """Wraps an assembler (same interface) and adds ``1/2 u^T A u - b^T u``."""
+
+    def __init__(self, base, matrix: sp.spmatrix, offset: Array) -> None:
+        self.base = base
+        self.A = sp.csr_matrix(matrix)
+        self.b = np.asarray(offset, dtype=np.float64).reshape(-1)
+        if self.A.shape != (base.n_dofs, base.n_dofs) or self.b.size != base.n_dofs:
+            raise ValueError("matrix must be (3n, 3n) and offset (3n,)")
+
+    def __getattr__(self, name: str):
+        return getattr(self.base, name)
+
+    def internal_force(self, u: Array) -> Array:
+        """Internal forces (3n,) N."""
+        return self.base.internal_force(u) + self.A @ u - self.b
+
+    def force_and_tangent(self, u: Array) -> tuple[Array, sp.csr_matrix]:
+        """Internal forces (3n,) N and tangent (3n, 3n) N/mm."""
+        f, K = self.base.force_and_tangent(u)
+        return f + self.A @ u - self.b, (K + self.A).tocsr()
+
+    def strain_energy(self, u: Array) -> float:
+        """Stored energy including the springs (mJ)."""
+        return self.base.strain_energy(u) + 0.5 * float(u @ (self.A @ u)) - float(self.b @ u)

@@ -1,0 +1,76 @@
+"""Mollified point evaluation: a point's displacement averaged over a ball of fixed radius.
+
+A force applied at one mesh point, or a displacement prescribed there, has no limit as the mesh
+is refined: in 3D a point (or a line of points, such as a needle) has zero capacity, so the
+response near it grows without bound (logarithmically for a line) as the elements shrink. The
+mollifier replaces the point by a smooth weight of fixed physical radius ``r``::
+
+    w_a(c) = int N_a(X) phi(|X - c| / r) dX / int phi(|X - c| / r) dX,    phi(s) = (1 - s^2)^2
+
+(``N_a`` the P1 shape functions, ``s < 1``), so that ``x_bar = sum_a w_a x_a`` is the tissue's
+mean position over the ball and a force ``F`` acting on it gives nodal forces ``w_a F``. The
+integral is a fixed lattice quadrature of the ball (the same points whatever the mesh), so the
+weights, and every answer built on them, converge as the mesh is refined at fixed ``r``; on
+elements much larger than ``r`` they become the barycentric coordinates of the centre.
+The parts of the ball outside the tissue are left out (the weights are renormalised).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from needleplan.mesh.locate import PointLocator
+
+Array = NDArray[np.float64]
+
+#: Lattice points per radius of the quadrature of the ball.
+LATTICE_PER_RADIUS: int = 3
+
+
+def ball_quadrature(radius: float, per_radius: int = LATTICE_PER_RADIUS) -> tuple[Array, Array]:
+    """Offsets (q, 3) mm and weights (q,) summing to 1 of the bump phi over a ball of ``radius``.
+
+    A cubic lattice of spacing ``radius / per_radius`` centred on the origin (symmetric under
+    the 48 symmetries of the cube), each point weighted by ``phi(|o| / radius)``.
+    """
+    if not (np.isfinite(radius) and radius > 0):
+        raise ValueError(f"radius must be > 0 mm, got {radius!r}")
+    k = np.arange(-per_radius, per_radius + 1)
+    grid = np.stack(np.meshgrid(k, k, k, indexing="ij"), axis=-1).reshape(-1, 3) / per_radius
+    s2 = (grid**2).sum(axis=1)
+    keep = s2 < 1.0
+    w = (1.0 - s2[keep]) ** 2
+    return grid[keep] * radius, w / w.sum()
+
+
+def mollified_weights(
+    locator: PointLocator,
+    centres: Array,
+    radius: float,
+    n_nodes: int,
+) -> sp.csr_matrix:
+    """Weights W (k, n) of the mollified evaluation at ``centres`` (k, 3) mm in ``locator``'s mesh.
+
+    Row j holds ``w_a(c_j)``; each row sums to 1. A centre whose whole ball lies outside the
+    mesh raises ``ValueError``. Deterministic; vectorized over centres and lattice points.
+    """
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+    offsets, qw = ball_quadrature(radius)
+    q = offsets.shape[0]
+    pts = (c[:, None, :] + offsets[None, :, :]).reshape(-1, 3)
+    elem, bary, inside = locator.locate_nearest(pts, tol=1e-9)
+    weight = np.tile(qw, c.shape[0]) * inside
+    row_sum = weight.reshape(-1, q).sum(axis=1)
+    if np.any(row_sum <= 0):
+        bad = int(np.flatnonzero(row_sum <= 0)[0])
+        raise ValueError(f"point {c[bad].tolist()} mm: its whole ball lies outside the tissue")
+    weight = weight / np.repeat(row_sum, q)
+    rows = np.repeat(np.arange(c.shape[0]), 4 * q)
+    cols = locator.tets[elem].reshape(-1)
+    vals = (bary * weight[:, None]).reshape(-1)
+    keep = vals != 0.0
+    return sp.csr_matrix(
+        (vals[keep], (rows[keep], cols[keep])), shape=(c.shape[0], n_nodes)
+    )  # duplicates are summed

@@ -1,0 +1,157 @@
+"""The embedded needle (interaction="embedded") against independent facts.
+
+Friction with every contact slipping equals the kinetic friction per mm times the embedded
+length; the tip force acts at every step after puncture; material points never drift; forces
+balance; the answer does not depend on the penalty stiffness or on the mollifier's quadrature.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from needleplan.embedded import contact_lengths
+from needleplan.fem.mollifier import ball_quadrature, mollified_weights
+from needleplan.insertion import InsertionError, InsertionSettings, simulate_insertion
+from needleplan.mesh.locate import PointLocator
+from needleplan.needle import NeedlePose, StickSlipLaw
+from needleplan.scenario import load_scenario
+
+FAST = [
+    "mesh.element_size_mm=15",
+    "needle.depth_mm=40",
+    "simulation.step_mm=2",
+    'material.element="linear_tet"',
+]
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return load_scenario(None, FAST).build()
+
+
+def embedded(**kw):
+    return InsertionSettings(step_mm=2.0, interaction="embedded", **kw)
+
+
+def test_contact_lengths_tile_the_embedded_length():
+    a = np.array([3.0, 0.4, 7.5, 1.0])
+    shares = contact_lengths(a, 9.0)
+    assert shares.sum() == pytest.approx(9.0 - 0.4, abs=1e-12)
+    # the first (entry) owns up to the midpoint with its neighbour, the last up to the tip
+    assert shares[1] == pytest.approx(0.3) and shares[2] == pytest.approx(9.0 - 5.25)
+    assert np.all(shares > 0)
+
+
+def test_ball_quadrature_is_symmetric_and_normalised():
+    offsets, w = ball_quadrature(2.0)
+    assert w.sum() == pytest.approx(1.0)
+    np.testing.assert_allclose(w @ offsets, 0.0, atol=1e-14)  # centred
+    assert np.linalg.norm(offsets, axis=1).max() < 2.0
+
+
+def test_mollified_weights_reproduce_linear_fields(problem):
+    """Rows sum to 1 and an affine field is evaluated exactly at the centre (interior)."""
+    mesh = problem.tissue.mesh
+    loc = PointLocator(mesh.nodes, mesh.tets)
+    centres = np.array([[45.0, 40.0, 30.0], [30.0, 20.0, 25.0]])
+    W = mollified_weights(loc, centres, 3.0, mesh.n_nodes)
+    np.testing.assert_allclose(np.asarray(W.sum(axis=1)).ravel(), 1.0, atol=1e-12)
+    A = np.array([[1.0, 0.2, -0.3], [0.1, 0.9, 0.4], [0.0, -0.5, 1.2]])
+    field = mesh.nodes @ A.T + np.array([1.0, 2.0, 3.0])
+    np.testing.assert_allclose(W @ field, centres @ A.T + np.array([1.0, 2.0, 3.0]), atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def all_slip(problem):
+    """Static = kinetic friction: a stuck station slips as soon as it carries any friction."""
+    law = StickSlipLaw(0.2, 0.2, 1.0, 0.5)
+    return simulate_insertion(problem.tissue, problem.pose, law, problem.targets, embedded())
+
+
+def test_total_friction_is_kinetic_friction_times_embedded_length(all_slip, problem):
+    law = StickSlipLaw(0.2, 0.2, 1.0, 0.5)
+    checked = 0
+    for s in all_slip.steps:
+        if all_slip.puncture_depth_mm is None or s.depth_mm <= all_slip.puncture_depth_mm:
+            continue
+        if s.n_stuck:
+            continue
+        friction = s.axial_force_N - s.tip_force_N
+        # embedded length: from the tissue's (dragged) entry point to the tip
+        assert 0.0 < s.embedded_length_mm <= s.depth_mm
+        assert friction == pytest.approx(law.kinetic_N_per_mm * s.embedded_length_mm, rel=0.05)
+        checked += 1
+    assert checked >= 10
+    last = all_slip.steps[-1]
+    assert last.n_stuck == 0
+
+
+def test_tip_force_acts_at_every_step_after_puncture(all_slip):
+    assert all_slip.puncture_depth_mm is not None
+    after = [s for s in all_slip.steps if s.depth_mm > all_slip.puncture_depth_mm]
+    assert after and all(s.tip_force_N == pytest.approx(0.5) for s in after)
+    before = [s for s in all_slip.steps if s.depth_mm < all_slip.puncture_depth_mm]
+    assert all(0.0 < s.tip_force_N <= 1.0 + 1e-9 for s in before)
+
+
+def test_force_depth_curve_has_no_pickup_steps(all_slip):
+    """With all contacts slipping the force grows by about f x step per step, never in jumps."""
+    f = np.array([s.axial_force_N for s in all_slip.steps])
+    d = np.array([s.depth_mm for s in all_slip.steps])
+    after = d > all_slip.puncture_depth_mm + 2.0
+    inc = np.diff(f[after])
+    assert inc.size >= 10
+    assert np.all(np.abs(inc) <= 1.5 * 0.2 * 2.0)
+
+
+def test_forces_balance_and_material_points_do_not_drift(all_slip, problem):
+    for s in all_slip.steps:
+        scale = max(1.0, np.abs(s.needle_force_N).max())
+        np.testing.assert_allclose(s.needle_force_N + s.support_force_N, 0.0, atol=1e-5 * scale)
+    assert np.all(all_slip.target_reference_drift_mm == 0.0)
+    np.testing.assert_array_equal(all_slip.reference_nodes, problem.tissue.mesh.nodes)
+
+
+def test_zero_friction_and_no_tip_forces_leave_the_tissue_at_rest(problem):
+    law = StickSlipLaw(0.0, 0.0, 0.0, 0.0)
+    res = simulate_insertion(problem.tissue, problem.pose, law, problem.targets, embedded())
+    assert np.abs(res.targets_final - res.targets_initial).max() < 1e-6
+    assert res.max_force_N < 1e-6
+
+
+def test_penalty_stiffness_does_not_change_the_answer(problem):
+    a = simulate_insertion(problem.tissue, problem.pose, problem.law, problem.targets, embedded())
+    b = simulate_insertion(
+        problem.tissue,
+        problem.pose,
+        problem.law,
+        problem.targets,
+        embedded(contact_stiffness_N_per_mm2=4.0),
+    )
+    # the axial drag (what friction does) is insensitive; the lateral position within 0.15 mm
+    v = problem.pose.direction
+    assert np.abs((a.targets_final - b.targets_final) @ v).max() < 0.02
+    assert np.abs(a.targets_final - b.targets_final).max() < 0.15
+    assert abs(a.steps[-1].axial_force_N - b.steps[-1].axial_force_N) < 0.05 * abs(
+        a.steps[-1].axial_force_N
+    )
+
+
+def test_tip_leaving_the_tissue_is_reported_with_its_depth(problem):
+    pose = NeedlePose.from_angles([45.0, 70.0, 30.0], 0.0, 0.0, 80.0)  # the block is 70 deep
+    with pytest.raises(InsertionError, match="leaves the tissue at depth 70"):
+        simulate_insertion(problem.tissue, pose, problem.law, problem.targets, embedded())
+
+
+def test_nodal_volume_element_runs_and_is_softer(problem):
+    """Without locking the tissue is softer: the same friction drags the targets further."""
+    plain = simulate_insertion(
+        problem.tissue, problem.pose, problem.law, problem.targets, embedded()
+    )
+    tissue = dataclasses.replace(problem.tissue, element="nodal_volume_tet")
+    soft = simulate_insertion(tissue, problem.pose, problem.law, problem.targets, embedded())
+    v = problem.pose.direction
+    drag_plain = (plain.targets_final - plain.targets_initial) @ v
+    drag_soft = (soft.targets_final - soft.targets_initial) @ v
+    assert np.all(drag_soft > drag_plain)
