@@ -362,6 +362,66 @@ def reproduce(
 
 
 @app.command()
+def convergence(
+    out_dir: OutOpt = Path("needleplan-convergence"),
+    overrides: SetOpt = None,
+    sets: Annotated[str, typer.Option(help="Target sets, e.g. 1,5,9.")] = "1,5,9",
+    refinements: Annotated[
+        str, typer.Option(help="mesh.refinement levels (relative to the scenario's), from 1.")
+    ] = "1,1.25,1.5,2",
+    reoptimize_up_to: Annotated[
+        float, typer.Option(help="Re-optimize plans at refinements up to this level.")
+    ] = 1.5,
+    workers: Annotated[int, typer.Option(help="Parallel processes.")] = 2,
+    quiet: QuietOpt = False,
+) -> None:
+    """Mesh-convergence study: answers against element size, extrapolated, plans across meshes."""
+    from needleplan.experiments.convergence import convergence_markdown, run_convergence
+    from needleplan.output.convergence_figures import convergence_figure
+    from needleplan.output.jsonio import write_json
+    from needleplan.output.staging import staged_directory
+
+    with _user_errors():
+        sc = _load(None, overrides)
+        check_output_directory(out_dir)
+        try:
+            set_list = [int(x) for x in sets.split(",") if x.strip()]
+            ref_list = [float(x) for x in refinements.split(",") if x.strip()]
+        except ValueError:
+            raise ValueError(
+                f"--sets/--refinements: expected lists like 1,5,9 and 1,1.5,2, got {sets!r} / "
+                f"{refinements!r}"
+            ) from None
+        if not set_list or any(s < 1 or s > 9 for s in set_list):
+            raise ValueError(f"--sets: expected target sets 1-9, got {sets!r}")
+
+        def report(msg: dict) -> None:
+            if not quiet:
+                console.print(
+                    f"set {msg['set']} r={msg['refinement']:g} {msg['kind']}: "
+                    f"{msg['nodes']} nodes, error {msg['error_mm']:.3f} mm "
+                    f"({msg['wall_time_s']:.0f} s)",
+                    markup=False,
+                    highlight=False,
+                )
+
+        data = run_convergence(
+            sc.model_dump(mode="json"),
+            sets=set_list,
+            refinements=ref_list,
+            reoptimize_up_to=reoptimize_up_to,
+            workers=workers,
+            report=report,
+        )
+        with staged_directory(out_dir) as stage:
+            write_json(stage / "convergence.json", data)
+            (stage / "convergence.md").write_text(convergence_markdown(data), encoding="utf-8")
+            convergence_figure(data, stage / "convergence.png")
+    out.print(convergence_markdown(data), markup=False, highlight=False)
+    out.print(f"Wall time {data['wall_time_s']:.0f} s. Outputs in {out_dir}/")
+
+
+@app.command()
 def demo(
     out_dir: OutOpt = Path("demo-output"),
     quiet: QuietOpt = False,

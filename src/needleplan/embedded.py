@@ -120,6 +120,7 @@ class EmbeddedInsertion:
         return self.W @ (self.X + u)
 
     def axial(self, x: Array) -> Array:
+        """Needle coordinates (k,) mm of points x (k, 3)."""
         return (x - self.p) @ self.v
 
     def _reference_points(
@@ -213,6 +214,7 @@ class EmbeddedInsertion:
 
     # ------------------------------------------------------------------ one step
     def step(self, depth: float, delta: float) -> StepRecord:
+        """Advance the tip to ``depth`` (by ``delta``) mm and reach equilibrium and states."""
         st = self.settings
         if self.punctured:
             # stations born where the tip cuts through in this step, located in the predicted
@@ -332,6 +334,7 @@ class EmbeddedInsertion:
         return out
 
     def frame(self, depth: float) -> StepState:
+        """The full state after a step (for ParaView output)."""
         return StepState(
             depth_mm=float(depth),
             reference_nodes=self.X.copy(),
