@@ -107,7 +107,9 @@ class InsertionSettings:
 
     step_mm: float = 1.0
     newton: NewtonOptions = field(
-        default_factory=lambda: NewtonOptions(rtol=1e-6, dtol=1e-5, reuse_factorization=True)
+        default_factory=lambda: NewtonOptions(
+            rtol=1e-6, dtol=1e-5, max_iterations=60, reuse_factorization=True, reuse_max_ratio=0.6
+        )
     )
     max_state_iterations: int = 12
     pickup_radius: float = 0.75
@@ -115,7 +117,7 @@ class InsertionSettings:
     min_dihedral_deg: float = 5.0
     keep_frames: bool = False
     interaction: str = "embedded"
-    contact_radius_mm: float = 3.0
+    contact_radius_mm: float = 5.0
     station_spacing_mm: float = 0.5
     contact_stiffness_N_per_mm2: float = 2.0
 

@@ -60,7 +60,7 @@ class PhantomMesh(_Model):
     size_mm: Vec3 = [90.0, 70.0, 60.0]
     prostate_centre_mm: Vec3 = [45.0, 25.0, 30.0]
     prostate_semi_axes_mm: Vec3 = [25.0, 22.0, 20.0]
-    element_size_mm: PositiveFloat = 13.0
+    element_size_mm: PositiveFloat = 10.4
     axial_element_size_mm: PositiveFloat | None = None
     band: BandConfig | None = None
     refinement: Annotated[float, Field(gt=0, le=16, allow_inf_nan=False)] = 1.0
@@ -253,7 +253,7 @@ class InteractionConfig(_Model):
     """
 
     model: Literal["embedded", "nodal"] = "embedded"
-    contact_radius_mm: Annotated[float, Field(gt=0, le=50, allow_inf_nan=False)] = 3.0
+    contact_radius_mm: Annotated[float, Field(gt=0, le=50, allow_inf_nan=False)] = 5.0
     station_spacing_mm: Annotated[float, Field(gt=0, le=20, allow_inf_nan=False)] = 0.5
     contact_stiffness_N_per_mm2: PositiveFloat = 2.0
     static_friction_N_per_mm: NonNegFloat = 0.4
@@ -285,7 +285,8 @@ class SimulationConfig(_Model):
 
     step_mm: Annotated[float, Field(gt=0, le=20, allow_inf_nan=False)] = 1.0
     newton_rtol: Annotated[float, Field(gt=0, lt=1)] = 1e-6
-    newton_max_iterations: Annotated[int, Field(ge=1, le=200)] = 25
+    newton_max_iterations: Annotated[int, Field(ge=1, le=200)] = 60
+    newton_reuse_ratio: Annotated[float, Field(gt=0, lt=1)] = 0.6
     max_state_iterations: Annotated[int, Field(ge=1, le=200)] = 12
     pickup_radius_elements: PositiveFloat = 0.75
     friction_length_cap_elements: PositiveFloat = 1.0
@@ -319,6 +320,7 @@ class SimulationConfig(_Model):
                 max_iterations=self.newton_max_iterations,
                 linear_solver=self.linear_solver,
                 reuse_factorization=self.modified_newton,
+                reuse_max_ratio=self.newton_reuse_ratio,
             ),
             max_state_iterations=self.max_state_iterations,
             pickup_radius=self.pickup_radius_elements,
