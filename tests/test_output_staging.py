@@ -1,47 +1,201 @@
-"""All-or-nothing output directories."""
+"""Output folders: all-or-nothing, never destroying what needleplan did not write."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
 
 from needleplan.cli import app
-from needleplan.output.staging import staged_directory
+from needleplan.errors import NeedleplanError, OutputError
+from needleplan.output.staging import (
+    MARKER_NAME,
+    check_output_directory,
+    clean_leftovers,
+    staged_directory,
+)
 
 runner = CliRunner()
+FAST = ["--quiet", "--set", "needle.depth_mm=5", "--set", "simulation.step_mm=5"]
 
 
-def test_success_replaces_the_directory_whole(tmp_path):
-    out = tmp_path / "out"
-    out.mkdir()
-    (out / "stale.vtu").write_text("old run")
+def tree(path: Path) -> dict[str, bytes | None]:
+    """Every entry below ``path`` with its content (None for folders)."""
+    return {
+        str(p.relative_to(path)): (None if p.is_dir() else p.read_bytes())
+        for p in sorted(path.rglob("*"))
+    }
+
+
+def our_output(path: Path, files=("old.json",)) -> Path:
+    path.mkdir()
+    (path / MARKER_NAME).write_text("needleplan")
+    for f in files:
+        (path / f).write_text("previous run")
+    return path
+
+
+def test_success_replaces_our_output_whole(tmp_path):
+    out = our_output(tmp_path / "out", ["stale.vtu"])
     with staged_directory(out) as stage:
         (stage / "result.json").write_text("{}")
         (stage / "sub").mkdir()
         (stage / "sub" / "a.txt").write_text("a")
-    assert sorted(p.name for p in out.iterdir()) == ["result.json", "sub"]
+    assert sorted(p.name for p in out.iterdir()) == [MARKER_NAME, "result.json", "sub"]
     assert (out / "sub" / "a.txt").read_text() == "a"
     assert [p.name for p in tmp_path.iterdir()] == ["out"]  # no staging or backup left
 
 
-def test_failure_leaves_the_previous_output_untouched(tmp_path):
+def test_an_empty_folder_is_used(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
-    (out / "keep.txt").write_text("previous")
+    with staged_directory(out) as stage:
+        (stage / "r.json").write_text("{}")
+    assert sorted(p.name for p in out.iterdir()) == [MARKER_NAME, "r.json"]
+
+
+def test_outputs_follow_the_umask(tmp_path):
+    old = os.umask(0o027)
+    try:
+        res = runner.invoke(app, ["simulate", "--out", str(tmp_path / "o"), *FAST])
+    finally:
+        os.umask(old)
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "o").stat().st_mode & 0o777 == 0o750
+    assert (tmp_path / "o" / "result.json").stat().st_mode & 0o777 == 0o640
+
+
+def test_failure_leaves_the_previous_output_untouched(tmp_path):
+    out = our_output(tmp_path / "out", ["keep.txt"])
+    before = tree(out)
     with pytest.raises(RuntimeError), staged_directory(out) as stage:
         (stage / "half.json").write_text("{")
         raise RuntimeError("solver failed")
-    assert [p.name for p in out.iterdir()] == ["keep.txt"]
+    assert tree(out) == before
     assert [p.name for p in tmp_path.iterdir()] == ["out"]
+
+
+def test_a_folder_with_foreign_files_is_refused_and_kept(tmp_path):
+    proj = tmp_path / "proj"
+    proj.mkdir()
+    (proj / "paper.tex").write_text("my thesis")
+    (proj / "figs").mkdir()
+    (proj / "figs" / "a.png").write_bytes(b"png")
+    before = tree(proj)
+    t0 = time.perf_counter()
+    res = runner.invoke(app, ["simulate", "--out", str(proj), *FAST])
+    assert res.exit_code == 2
+    assert time.perf_counter() - t0 < 1.0  # refused before any computation
+    msg = " ".join(res.output.split())
+    assert "--out" in msg and "did not write" in msg and "paper.tex" in msg
+    assert tree(proj) == before
+    assert [p.name for p in tmp_path.iterdir()] == ["proj"]
+    with pytest.raises(OutputError):
+        check_output_directory(proj)
+
+
+def test_output_folder_holding_the_scenario_is_refused(tmp_path):
+    proj = tmp_path / "proj"
+    proj.mkdir()
+    sc = proj / "s.toml"
+    sc.write_text("[needle]\ndepth_mm = 5.0\n")
+    (proj / MARKER_NAME).write_text("")  # even a folder needleplan wrote
+    before = tree(proj)
+    res = runner.invoke(app, ["simulate", str(sc), "--out", str(proj), "--quiet"])
+    assert res.exit_code == 2
+    msg = " ".join(res.output.split())
+    assert "--out" in msg and "s.toml" in msg and "delete" in msg
+    assert tree(proj) == before
+
+
+@pytest.mark.parametrize("bad", ["", ".", "/proc/needleplan-x", "FILE/below"])
+def test_impossible_output_locations_fail_before_computing(tmp_path, monkeypatch, bad):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "FILE").write_text("user data")
+    (tmp_path / "keep.txt").write_text("keep")
+    before = tree(tmp_path)
+    t0 = time.perf_counter()
+    # the default depth and step: a real run would take seconds
+    res = runner.invoke(app, ["simulate", "--out", bad, "--quiet"])
+    elapsed = time.perf_counter() - t0
+    assert res.exit_code == 2, res.output
+    assert elapsed < 1.0
+    msg = " ".join(res.output.split())
+    assert msg.startswith("error: --out") and "default scenario" not in msg
+    assert "staging" not in msg
+    assert tree(tmp_path) == before
 
 
 def test_an_existing_file_as_output_is_a_clear_error(tmp_path):
     target = tmp_path / "f1"
     target.write_text("not a directory")
-    res = runner.invoke(
-        app, ["simulate", "--out", str(target), "--quiet", "--set", "needle.depth_mm=5"]
-    )
+    res = runner.invoke(app, ["simulate", "--out", str(target), *FAST])
     assert res.exit_code == 2
-    assert "not a directory" in res.output and "f1" in res.output
+    assert "not a folder" in res.output and "f1" in res.output
+    assert target.read_text() == "not a directory"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f1"]
+
+
+def test_leftovers_of_killed_runs_are_cleaned_and_others_kept(tmp_path):
+    dead = 2**22 + 12345  # above the default pid_max: no such process
+    stale = tmp_path / f".out.needleplan-staging-{dead}-abc"
+    our_output(stale, ["half.vtu"])
+    foreign = tmp_path / f".out.needleplan-staging-{dead}-xyz"  # same pattern, not ours
+    foreign.mkdir()
+    (foreign / "data.txt").write_text("user")
+    alive = tmp_path / f".out.needleplan-staging-{os.getpid()}-def"
+    our_output(alive)
+    with staged_directory(tmp_path / "out") as stage:
+        (stage / "r.json").write_text("{}")
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert stale.name not in names
+    assert foreign.name in names and (foreign / "data.txt").read_text() == "user"
+    assert alive.name in names and "out" in names
+
+
+def test_a_backup_left_by_a_killed_swap_is_put_back(tmp_path):
+    dead = 2**22 + 12346
+    backup = our_output(tmp_path / f".out.needleplan-old-{dead}-abc", ["previous.json"])
+    clean_leftovers(tmp_path / "out")
+    assert (tmp_path / "out" / "previous.json").read_text() == "previous run"
+    assert not backup.exists()
+
+
+def _staging(parent: Path):
+    return [p for p in parent.iterdir() if ".needleplan-staging-" in p.name]
+
+
+@pytest.mark.slow
+def test_sigterm_mid_write_leaves_the_previous_output(tmp_path):
+    out = our_output(tmp_path / "out", ["previous.json"])
+    before = tree(out)
+    cmd = [sys.executable, "-m", "needleplan", "simulate", "--out", str(out), "--quiet"]
+    cmd += ["--set", "needle.depth_mm=40", "--set", "simulation.step_mm=0.25"]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    seen = False
+    while time.monotonic() < deadline and proc.poll() is None:
+        stages = _staging(tmp_path)
+        if stages and any(p.suffix == ".vtu" for p in stages[0].iterdir()):
+            seen = True  # the time series is being written
+            proc.send_signal(signal.SIGTERM)
+            break
+        time.sleep(0.005)
+    _, err = proc.communicate(timeout=60)
+    assert seen, f"the run ended before writing was seen: {proc.returncode} {err}"
+    assert proc.returncode == 143, err
+    assert "SIGTERM" in err and "Traceback" not in err
+    assert tree(out) == before
+    assert _staging(tmp_path) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_output_errors_are_needleplan_errors():
+    assert issubclass(OutputError, NeedleplanError) and issubclass(OutputError, OSError)
 
 
 def test_user_values_are_not_parsed_as_markup(tmp_path):

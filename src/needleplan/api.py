@@ -7,6 +7,7 @@ from pathlib import Path
 
 from needleplan.insertion import InsertionResult, StepRecord, simulate_insertion
 from needleplan.needle.pose import NeedlePose
+from needleplan.needle.validity import check_needle_path
 from needleplan.planning.linefit import FrontPlane, PlanIteration, PlanResult, optimize_insertion
 from needleplan.scenario import Problem, Scenario
 
@@ -21,6 +22,16 @@ def simulate(
     """Run the insertion a scenario describes (default: the embedded paper scenario).
 
     Returns the result and the built problem (mesh, tissue, pose, law, targets, settings).
+
+    Raises
+    ------
+    WorkLimitError
+        If the scenario implies more work than its ``limits`` allow (before anything is built).
+    NeedlePathError
+        If a target lies outside the tissue, or the needle does not enter through the surface
+        heading inward, or would leave the tissue before its tip reaches the depth.
+    ScenarioError, MeshError, InsertionError, SolverError
+        Other invalid input, or a failed insertion.
     """
     sc = scenario or Scenario.default()
     problem = sc.build(Path(base_dir) if base_dir else None, keep_frames=keep_frames)
@@ -48,11 +59,15 @@ def plan(
     """Optimize insertion point, heading and depth for the scenario's targets (paper, sec. IV).
 
     The scenario's needle pose is ignored: the optimizer starts on the undeformed target line.
+    Every pose it proposes is checked like a scenario's (:func:`check_needle_path`): a pose
+    whose needle would leave the tissue raises :class:`~needleplan.errors.NeedlePathError`.
     """
     sc = scenario or Scenario.default()
-    problem = sc.build(Path(base_dir) if base_dir else None)
+    problem = sc.build(Path(base_dir) if base_dir else None, check_pose=False)
+    mesh = problem.tissue.mesh
 
     def simulate(pose: NeedlePose):
+        check_needle_path(mesh, pose)  # every pose the planner proposes must enter the tissue
         return simulate_insertion(
             problem.tissue, pose, problem.law, problem.targets, problem.settings, progress
         ).targets_final

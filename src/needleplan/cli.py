@@ -1,16 +1,21 @@
 """Command-line interface: ``needleplan simulate | optimize | reproduce | demo | mesh | schema``.
 
-The only module that prints. Errors of the user's making (bad scenario, bad mesh, solver
-failure) end with a one-paragraph message and exit code 2, never a traceback.
+The only module that prints. Errors of the user's making (bad scenario, bad mesh, pose, output
+location, work limits, solver failure) end with a one-paragraph message and exit code 2, never a
+traceback; an interruption (Ctrl-C, SIGTERM) exits with 130 / 143 leaving no partial output; an
+unexpected failure (a bug) exits with 3 and a one-line message. ``needleplan --debug ...`` shows
+the traceback of any failure.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import signal
 import sys
+import threading
 import time
-from contextlib import contextmanager, nullcontext
+from contextlib import ExitStack, contextmanager, nullcontext
 from pathlib import Path
 from typing import Annotated
 
@@ -18,7 +23,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-from needleplan.errors import NeedleplanError
+from needleplan.errors import NeedleplanError, OutputError, OverrideError
 from needleplan.output.staging import check_output_directory
 
 app = typer.Typer(
@@ -26,8 +31,35 @@ app = typer.Typer(
     no_args_is_help=True,
     help="Needle insertion simulation and planning in non-linear soft tissue (mm, N, MPa).",
 )
-console = Console(stderr=True)
+console = Console(stderr=True, soft_wrap=True)  # messages are not hard-wrapped
 out = Console(soft_wrap=True)
+#: Printed rows of per-target and per-iteration tables (the files hold all of them).
+MAX_PRINTED_ROWS = 20
+_options = {"debug": False}
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled like Ctrl-C: the run stops and leaves no partial output."""
+
+
+def _on_sigterm(signum, frame) -> None:  # pragma: no cover - exercised in a subprocess test
+    raise Terminated()
+
+
+def install_signal_handlers() -> None:
+    """Handle SIGTERM (sent by ``timeout``, schedulers, ``docker stop``) like SIGINT."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _on_sigterm)
+
+
+@app.callback()
+def _main_options(
+    debug: Annotated[
+        bool, typer.Option("--debug", help="Show the traceback of any failure.")
+    ] = False,
+) -> None:
+    _options["debug"] = debug
+
 
 ScenarioArg = Annotated[
     Path | None,
@@ -35,7 +67,14 @@ ScenarioArg = Annotated[
         help="Scenario file (.toml, .yaml, .json); default: the embedded paper scenario."
     ),
 ]
-OutOpt = Annotated[Path, typer.Option("--out", "-o", help="Output directory.")]
+OutOpt = Annotated[
+    str,
+    typer.Option(
+        "--out",
+        "-o",
+        help="Output folder: created, or replaced if empty or written by needleplan before.",
+    ),
+]
 SetOpt = Annotated[
     list[str] | None,
     typer.Option("--set", "-s", help="Override a scenario field: dotted.field=value (repeatable)."),
@@ -48,22 +87,59 @@ def _f(x: float, digits: int = 2) -> str:
     return f"{round(float(x), digits) + 0.0:.{digits}f}"
 
 
-@contextmanager
-def _user_errors(source: Path | None = None):
-    """Turn the errors of the user's making into a message and exit code 2.
+def _error(text: str, code: int) -> typer.Exit:
+    console.print("[bold red]error:[/] ", end="")
+    console.print(text, highlight=False, markup=False)
+    return typer.Exit(code)
 
-    Messages that do not already name the scenario are prefixed with it.
+
+@contextmanager
+def _user_errors(source: Path | None = None, out_dir: str | None = None):
+    """Turn failures into a message and an exit code (tracebacks only with ``--debug``).
+
+    Errors of the user's making (every :class:`NeedleplanError`, and the system's OSError) give
+    exit code 2; messages that do not already name the scenario are prefixed with it, output
+    errors with ``--out``, override errors with ``--set``. Ctrl-C gives 130, SIGTERM 143.
     """
     try:
         yield
-    except (NeedleplanError, ValueError, OSError) as exc:
-        text = str(exc)
+    except typer.Exit:
+        raise
+    except KeyboardInterrupt as exc:
+        signame = "SIGTERM" if isinstance(exc, Terminated) else "interrupt"
+        raise _error(
+            f"stopped by {signame}; no output was written", 143 if signame == "SIGTERM" else 130
+        ) from None
+    except Exception as exc:
+        if _options["debug"]:
+            raise
+        text = str(exc) or type(exc).__name__
         name = str(source) if source is not None else "default scenario"
-        if name not in text and not text.startswith("--"):
-            text = f"{name}: {text}"
-        console.print("[bold red]error:[/] ", end="")
-        console.print(text, highlight=False, markup=False)
-        raise typer.Exit(2) from None
+        if isinstance(exc, OutputError):
+            if out_dir is not None:
+                import os
+
+                text = text.removeprefix(f"{os.path.abspath(out_dir or '.')}: ")
+                text = f"--out {out_dir!r}: {text}"
+        elif isinstance(exc, OverrideError):
+            text = f"--set {text}"
+        elif isinstance(exc, MemoryError):
+            raise _error(
+                f"{name}: ran out of memory; the work limits (section limits, see the README) "
+                f"estimate too little for this machine: lower limits.max_memory_GB or use a "
+                f"coarser mesh",
+                2,
+            ) from None
+        elif isinstance(exc, NeedleplanError | OSError):
+            if name not in text and not text.startswith("--"):
+                text = f"{name}: {text}"
+        else:
+            raise _error(
+                f"internal error (please report it): {type(exc).__name__}: {text} "
+                f"(run with --debug for the traceback)",
+                3,
+            ) from None
+        raise _error(text, 2) from None
 
 
 def _load(scenario: Path | None, overrides: list[str] | None):
@@ -72,12 +148,21 @@ def _load(scenario: Path | None, overrides: list[str] | None):
     return load_scenario(scenario, overrides or [])
 
 
+def _inputs(sc, scenario: Path | None) -> list[Path]:
+    """The user's input files, which an output folder must not contain."""
+    files = [scenario] if scenario is not None else []
+    resolve = getattr(sc.mesh, "resolve", None)
+    if resolve is not None:
+        files.append(resolve(scenario.parent if scenario else None))
+    return files
+
+
 def _progress(total_mm: float, step_mm: float, quiet: bool, label: str = "insertion"):
     if quiet:
         return None, None
-    from needleplan.insertion import depth_schedule
+    from needleplan.workload import step_count
 
-    n_steps = len(depth_schedule(total_mm, step_mm))
+    n_steps = int(step_count(total_mm, step_mm))
     count = {"step": 0}
     prog = Progress(
         TextColumn("[bold]{task.description}"),
@@ -117,18 +202,18 @@ def simulate(
     from needleplan.output.insertion_report import write_insertion_outputs
     from needleplan.output.staging import staged_directory
 
-    with _user_errors(scenario):
+    with _user_errors(scenario, out_dir):
         sc = _load(scenario, overrides)
-        check_output_directory(out_dir)
         base = scenario.parent if scenario else None
-        prog, update = _progress(sc.needle.depth_mm, sc.simulation.step_mm, quiet)
-        t0 = time.perf_counter()
-        with prog or nullcontext():
-            result, problem = run_simulation(
-                sc, base_dir=base, keep_frames=sc.output.time_series, progress=update
-            )
-        wall = time.perf_counter() - t0
-        with staged_directory(out_dir) as stage:
+        sc.check_work(base_dir=base)
+        with staged_directory(out_dir, protect=_inputs(sc, scenario)) as stage:
+            prog, update = _progress(sc.needle.depth_mm, sc.simulation.step_mm, quiet)
+            t0 = time.perf_counter()
+            with prog or nullcontext():
+                result, problem = run_simulation(
+                    sc, base_dir=base, keep_frames=sc.output.time_series, progress=update
+                )
+            wall = time.perf_counter() - t0
             write_insertion_outputs(
                 result,
                 stage,
@@ -144,9 +229,12 @@ def simulate(
         f"({mesh.n_nodes} nodes, {mesh.n_elements} tets) in {wall:.1f} s; "
         f"max force {result.max_force_N:.2f} N; error {result.error_mm:.2f} mm"
     )
-    for i, (a, b, e) in enumerate(
-        zip(result.targets_initial, result.targets_final, result.target_errors_mm, strict=True)
-    ):
+    rows = zip(result.targets_initial, result.targets_final, result.target_errors_mm, strict=True)
+    for i, (a, b, e) in enumerate(rows):
+        if i == MAX_PRINTED_ROWS:
+            rest = len(result.target_errors_mm) - MAX_PRINTED_ROWS
+            out.print(f"  ... and {rest} more targets (all in result.json)")
+            break
         out.print(
             f"  target {i + 1}: ({a[0]:.1f}, {a[1]:.1f}, {a[2]:.1f}) -> "
             f"({b[0]:.2f}, {b[1]:.2f}, {b[2]:.2f}) mm, {e:.2f} mm from the needle"
@@ -214,9 +302,10 @@ def optimize(
     from needleplan.output.jsonio import write_json
     from needleplan.output.staging import staged_directory
 
-    with _user_errors(scenario):
+    with _user_errors(scenario, out_dir), ExitStack() as stack:
         sc = _load(scenario, overrides)
-        check_output_directory(out_dir)
+        sc.check_work(base_dir=scenario.parent if scenario else None)
+        stage = stack.enter_context(staged_directory(out_dir, protect=_inputs(sc, scenario)))
         t0 = time.perf_counter()
         status = console.status("optimizing", spinner="dots") if not quiet else None
         count = {"n": 0}
@@ -248,26 +337,25 @@ def optimize(
         data = _plan_dict(result)
         data["wall_time_s"] = time.perf_counter() - t0
         data["scenario"] = sc.model_dump(mode="json")
-        with staged_directory(out_dir) as stage:
-            write_json(stage / "plan.json", data)
-            plot_iterations_3d(
-                data["iterations"],
-                stage / "plan_iterations.png",
-                targets_initial=result.targets_initial,
-                equal_aspect=False,
-                title="Targets, needle and fitted line per iteration",
-            )
-            plot_iterations_projections(
-                data["iterations"],
-                stage / "plan_projections.png",
-                targets_initial=result.targets_initial,
-                title="Side (y-z) and top (y-x) views per iteration",
-            )
-            plot_error_history(
-                {"plan": [it["error_mm"] for it in data["iterations"]]},
-                stage / "plan_error.png",
-                log_y=True,
-            )
+        write_json(stage / "plan.json", data)
+        plot_iterations_3d(
+            data["iterations"],
+            stage / "plan_iterations.png",
+            targets_initial=result.targets_initial,
+            equal_aspect=False,
+            title="Targets, needle and fitted line per iteration",
+        )
+        plot_iterations_projections(
+            data["iterations"],
+            stage / "plan_projections.png",
+            targets_initial=result.targets_initial,
+            title="Side (y-z) and top (y-x) views per iteration",
+        )
+        plot_error_history(
+            {"plan": [it["error_mm"] for it in data["iterations"]]},
+            stage / "plan_error.png",
+            log_y=True,
+        )
     _print_plan(data)
     out.print(f"Wall time {data['wall_time_s']:.1f} s. Outputs in {out_dir}/")
 
@@ -296,26 +384,36 @@ def reproduce(
     )
     from needleplan.output.staging import staged_directory
 
-    def parse(text: str) -> list[int]:
+    def parse(text: str, option: str, allow_empty: bool) -> list[int]:
         out_sets: list[int] = []
-        for part in filter(None, (p.strip() for p in text.split(","))):
-            if "-" in part:
-                a, b = part.split("-", 1)
-                out_sets += list(range(int(a), int(b) + 1))
-            else:
-                out_sets.append(int(part))
-        return out_sets
-
-    with _user_errors():
-        sc = _load(None, overrides)
-        check_output_directory(out_dir)
         try:
-            set_list, base_list = parse(sets), parse(baseline_sets)
+            for part in filter(None, (p.strip() for p in text.split(","))):
+                if "-" in part:
+                    a, b = part.split("-", 1)
+                    if int(b) < int(a):
+                        raise ValueError
+                    out_sets += list(range(int(a), int(b) + 1))
+                else:
+                    out_sets.append(int(part))
         except ValueError:
-            raise ValueError(
-                f"--sets/--baseline-sets: expected numbers like 1,5,9 or 1-9, "
-                f"got {sets!r} / {baseline_sets!r}"
+            raise typer.BadParameter(
+                f"expected set numbers like 1,5,9 or 1-9, got {text!r}", param_hint=option
             ) from None
+        bad = sorted({k for k in out_sets if not 1 <= k <= 9})
+        if bad:
+            raise typer.BadParameter(
+                f"the paper has target sets 1 to 9, got {bad}", param_hint=option
+            )
+        if not out_sets and not allow_empty:
+            raise typer.BadParameter("no target set given (e.g. 1,5,9 or 1-9)", param_hint=option)
+        return sorted(set(out_sets))
+
+    set_list = parse(sets, "--sets", allow_empty=False)
+    base_list = parse(baseline_sets, "--baseline-sets", allow_empty=True)
+    with _user_errors(None, out_dir), ExitStack() as stack:
+        sc = _load(None, overrides)
+        sc.check_work()
+        stage = stack.enter_context(staged_directory(out_dir))
         n_tasks = len(build_tasks(sc, set_list, base_list, linear, max_evaluations))
         prog = (
             None
@@ -351,8 +449,7 @@ def reproduce(
                 workers=workers,
                 progress=report if prog is not None else None,
             )
-        with staged_directory(out_dir) as stage:
-            write_report(data, stage)
+        write_report(data, stage)
     out.print("Table II (ours beside the paper's):")
     out.print(table2_markdown(data), markup=False, highlight=False)
     out.print(
@@ -367,8 +464,12 @@ def demo(
     quiet: QuietOpt = False,
 ) -> None:
     """The main job on the embedded default scenario: plan set 5, then simulate the plan."""
-    optimize(None, out_dir / "plan", None, quiet)
-    plan = json.loads((out_dir / "plan" / "plan.json").read_text())["plan"]
+    base = Path(out_dir)
+    with _user_errors(None, out_dir):
+        for sub in ("plan", "insertion"):  # both locations are checked before the first run
+            check_output_directory(base / sub)
+    optimize(None, str(base / "plan"), None, quiet)
+    plan = json.loads((base / "plan" / "plan.json").read_text())["plan"]
     p = plan["insertion_point"]
     needle = [
         f"needle.insertion_point_mm=[{p[0]!r}, {p[1]!r}, {p[2]!r}]",
@@ -377,7 +478,7 @@ def demo(
         f"needle.depth_mm={plan['depth_mm']!r}",
     ]
     out.print("Simulating the optimized insertion with full outputs:")
-    simulate(None, out_dir / "insertion", needle, quiet)
+    simulate(None, str(base / "insertion"), needle, quiet)
 
 
 @app.command()
@@ -387,8 +488,9 @@ def validate(
     """Check a scenario file and print the validated scenario as JSON."""
     with _user_errors(scenario):
         sc = _load(scenario, overrides)
-        sc.build(scenario.parent)  # meshes, supports, materials: the checks a run would make
-    out.print_json(json.dumps(sc.model_dump(mode="json")))
+        # work limits, mesh, supports, materials, targets, needle path: the checks a run makes
+        sc.build(scenario.parent)
+    sys.stdout.write(json.dumps(sc.model_dump(mode="json"), indent=2) + "\n")
 
 
 @app.command()
@@ -401,9 +503,15 @@ def schema(
 
     if output is None:
         out.print_json(json.dumps(json_schema()))
-    else:
+        return
+    try:
         write_json(output, json_schema())
-        out.print(f"Wrote {output}")
+    except (OSError, NeedleplanError) as exc:
+        if _options["debug"]:
+            raise
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise _error(f"--output {output}: cannot write the schema ({reason})", 2) from None
+    out.print(f"Wrote {output}")
 
 
 @app.command()
@@ -422,7 +530,10 @@ def mesh(
 
     with _user_errors(scenario):
         sc = _load(scenario, overrides)
-        m = sc.mesh.load(scenario.parent if scenario else None)
+        base = scenario.parent if scenario else None
+        sc.check_work(base_dir=base, solve=False)
+        m = sc.mesh.load(base)
+        sc.check_work(m, solve=False)
         write_mesh(output, m)
     out.print(QualityReport.from_mesh(m).summary())
     out.print(f"Wrote {output}")
@@ -431,4 +542,5 @@ def mesh(
 def main() -> None:  # pragma: no cover - console entry point
     """Entry point with quiet library logging."""
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
+    install_signal_handlers()
     app()

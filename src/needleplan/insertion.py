@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from needleplan.errors import NeedleplanError, SolverError
+from needleplan.errors import InsertionError, SolverError
 from needleplan.fem.assembly import Assembler
 from needleplan.fem.constraints import NodalConstraints
 from needleplan.fem.materials import Material
@@ -36,10 +36,6 @@ from needleplan.needle.targets import MaterialPoints
 
 Array = NDArray[np.float64]
 log = logging.getLogger(__name__)
-
-
-class InsertionError(NeedleplanError, RuntimeError):
-    """The insertion cannot start or continue (no surface node at the entry, bad targets, ...)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -298,8 +294,11 @@ class _Insertion:
         node = self.relocate(self.p.copy(), eligible, 1.5 * self.h)
         if node is None:
             raise InsertionError(
-                f"no free surface node within {1.5 * self.h:.2f} mm of the insertion point "
-                f"{self.p.tolist()} mm: is the point on the tissue surface?"
+                f"the needle cannot enter at the insertion point {self.p.tolist()} mm: no "
+                f"surface node within {1.5 * self.h:.2f} mm of it can be moved onto it (the "
+                f"point is off the tissue surface, the nodes there are held by the supports, or "
+                f"moving one would make an element's dihedral angle smaller than the "
+                f"mesh-quality guard min_dihedral_deg = {self.settings.min_dihedral_deg} deg)"
             )
         self.state[node] = NodeState.TIP
         self.axial[node] = 0.0

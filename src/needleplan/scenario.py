@@ -18,7 +18,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from needleplan.errors import NeedleplanError
+from needleplan.errors import NeedlePathError, OverrideError, ScenarioError
 from needleplan.fem.materials import LinearElastic, Material, NeoHookean
 from needleplan.fem.newton import NewtonOptions
 from needleplan.insertion import InsertionSettings, Tissue
@@ -32,12 +32,17 @@ PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 
 
-class ScenarioError(NeedleplanError, ValueError):
-    """A scenario file or override is invalid; the message names the file, field and value."""
+__all__ = ["Scenario", "ScenarioError", "Problem", "load_scenario", "read_raw", "json_schema"]
+
+#: Scenario files larger than this are refused unread (a scenario is a few kB).
+MAX_SCENARIO_FILE_BYTES = 16_000_000
+#: Validation problems listed in an error message (the rest are counted).
+MAX_LISTED_PROBLEMS = 20
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # strict: no booleans as numbers, no strings as numbers or booleans, no float indices
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
 
 # ----------------------------------------------------------------------------------- mesh
@@ -79,14 +84,16 @@ class FileMesh(_Model):
     region_field: str | None = None
     scale_to_mm: PositiveFloat = 1.0
 
+    def resolve(self, base_dir: Path | None = None) -> Path:
+        """The mesh file's path; a relative path is taken relative to the scenario file."""
+        p = Path(self.path)
+        return base_dir / p if not p.is_absolute() and base_dir is not None else p
+
     def load(self, base_dir: Path | None = None) -> TetMesh:
         """Read the mesh; a relative path is taken relative to the scenario file."""
         from needleplan.mesh.io import read_mesh
 
-        p = Path(self.path)
-        if not p.is_absolute() and base_dir is not None:
-            p = base_dir / p
-        mesh = read_mesh(p, region_field=self.region_field)
+        mesh = read_mesh(self.resolve(base_dir), region_field=self.region_field)
         if self.scale_to_mm != 1.0:
             mesh = TetMesh(
                 mesh.nodes * self.scale_to_mm,
@@ -266,10 +273,16 @@ class SimulationConfig(_Model):
     @field_validator("linear_solver")
     @classmethod
     def _known_solver(cls, v: str) -> str:
-        from needleplan.fem.linsolve import _REGISTRY
+        from needleplan.fem.linsolve import _REGISTRY, available_linear_solvers
 
         if v not in _REGISTRY:
             raise ValueError(f"unknown linear solver {v!r}; known: {sorted(_REGISTRY)}")
+        if v not in available_linear_solvers():
+            hint = " (pip install 'needleplan[fast]')" if v == "pardiso" else ""
+            raise ValueError(
+                f"linear solver {v!r} needs an optional package that is not installed{hint}; "
+                f"available here: {available_linear_solvers()}"
+            )
         return v
 
     def settings(self, keep_frames: bool = False) -> InsertionSettings:
@@ -319,6 +332,22 @@ class OutputConfig(_Model):
     force_plot: bool = True
 
 
+class LimitsConfig(_Model):
+    """Caps on the work one run may imply (see :mod:`needleplan.workload`); raise them here."""
+
+    max_nodes: Annotated[int, Field(ge=1)] = 1_000_000
+    max_elements: Annotated[int, Field(ge=1)] = 6_000_000
+    max_steps: Annotated[int, Field(ge=1)] = 20_000
+    max_targets: Annotated[int, Field(ge=1)] = 10_000
+    max_memory_GB: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+
+    def limits(self):
+        """The :class:`needleplan.workload.Limits`."""
+        from needleplan.workload import Limits
+
+        return Limits(**self.model_dump())
+
+
 class Scenario(_Model):
     """A whole simulation: mesh, material, supports, needle, interaction, numerics, targets."""
 
@@ -331,17 +360,87 @@ class Scenario(_Model):
     targets: TargetsConfig = TargetsConfig()
     optimizer: OptimizerConfig = OptimizerConfig()
     output: OutputConfig = OutputConfig()
+    limits: LimitsConfig = LimitsConfig()
 
     @classmethod
     def default(cls) -> Scenario:
         """The embedded default scenario (the paper's set 5)."""
         return cls.model_validate(default_raw())
 
-    def build(self, base_dir: Path | None = None, keep_frames: bool = False) -> Problem:
-        """Create the simulation objects (meshes a phantom or reads the mesh file)."""
+    def check_work(
+        self, mesh: TetMesh | None = None, base_dir: Path | None = None, *, solve: bool = True
+    ) -> None:
+        """Refuse a scenario that implies more work than ``limits`` allows (fast, builds nothing).
+
+        Without ``mesh``, a phantom is counted in closed form and a mesh file by its size; with
+        it, its actual counts are used. ``solve=False`` checks only building the mesh.
+
+        Raises
+        ------
+        WorkLimitError
+            Naming the fields and the limit.
+        """
+        from needleplan import workload
+
+        lim = self.limits.limits()
+        if mesh is not None:
+            n, m = float(mesh.n_nodes), float(mesh.n_elements)
+            source = f"the mesh ({mesh.n_nodes} nodes, {mesh.n_elements} elements)"
+            workload.check_mesh_counts(n, m, lim, source, solve=solve)
+        elif isinstance(self.mesh, PhantomMesh):
+            n, m = workload.phantom_counts(self.mesh.size_mm, self.mesh.element_size_mm)
+            source = (
+                f"mesh.element_size_mm = {self.mesh.element_size_mm:g} with mesh.size_mm = "
+                f"{[float(f'{x:g}') for x in self.mesh.size_mm]}"
+            )
+            workload.check_mesh_counts(n, m, lim, source, solve=solve)
+        else:
+            workload.check_file_size(self.mesh.resolve(base_dir), lim)
+            return
+        if solve:
+            workload.check_run(
+                n,
+                m,
+                self.needle.depth_mm,
+                self.simulation.step_mm,
+                len(self.targets.points_mm),
+                lim,
+                keep_frames=self.output.time_series,
+            )
+
+    def build(
+        self, base_dir: Path | None = None, keep_frames: bool = False, *, check_pose: bool = True
+    ) -> Problem:
+        """Create the simulation objects (meshes a phantom or reads the mesh file).
+
+        The work the scenario implies is checked first (:meth:`check_work`); then the targets
+        must lie inside the tissue and, with ``check_pose``, the needle must enter through the
+        surface heading inward and stay inside the undeformed tissue to its tip
+        (:mod:`needleplan.needle.validity`).
+
+        Raises
+        ------
+        WorkLimitError, ScenarioError, MeshError, NeedlePathError
+        """
+        from needleplan.needle.validity import check_needle_path, check_targets_inside
+
+        self.check_work(base_dir=base_dir)
         mesh = self.mesh.load(base_dir)
+        self.check_work(mesh)
         fixed, supports = self.supports.build(mesh)
         tissue = Tissue(mesh, self.material.build(mesh), fixed, supports)
+        fields = {
+            "insertion_point": "needle.insertion_point_mm",
+            "heading": "needle.yaw_deg, needle.pitch_deg",
+            "depth": "needle.depth_mm",
+            "targets": "targets.points_mm",
+        }
+        try:
+            check_targets_inside(mesh, self.targets.points_mm)
+            if check_pose:
+                check_needle_path(mesh, self.needle.pose())
+        except NeedlePathError as exc:
+            raise NeedlePathError(f"{fields[exc.field]}: {exc}", field=exc.field) from None
         return Problem(
             tissue=tissue,
             pose=self.needle.pose(),
@@ -366,8 +465,9 @@ class Problem:
 
 # ----------------------------------------------------------------------------------- files
 def _format_errors(source: str, exc: ValidationError, raw: dict[str, Any]) -> str:
-    lines = [f"{source}: invalid scenario ({exc.error_count()} problem(s))"]
-    for err in exc.errors():
+    count = exc.error_count()
+    lines = [f"{source}: invalid scenario ({count} problem(s))"]
+    for err in exc.errors()[:MAX_LISTED_PROBLEMS]:
         loc = ".".join(str(p) for p in err["loc"] if not str(p).startswith("function-after"))
         loc = loc.replace(".phantom.", ".").replace(".file.", ".")
         value = err.get("input")
@@ -375,20 +475,25 @@ def _format_errors(source: str, exc: ValidationError, raw: dict[str, Any]) -> st
         if len(shown) > 80:
             shown = shown[:77] + "..."
         lines.append(f"  {loc or '(top level)'}: {err['msg']} (got {shown})")
+    if count > MAX_LISTED_PROBLEMS:
+        lines.append(f"  ... and {count - MAX_LISTED_PROBLEMS} more")
     return "\n".join(lines)
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
-    """``"needle.yaw_deg=5"`` -> (["needle", "yaw_deg"], 5.0); values are parsed as TOML."""
+    """``"needle.yaw_deg=5"`` -> (["needle", "yaw_deg"], 5.0); values are parsed as TOML.
+
+    A value that is not valid TOML is taken as a string (``kind=file`` -> ``"file"``).
+    """
     if "=" not in text:
-        raise ScenarioError(f"--set {text!r}: expected dotted.field=value")
+        raise OverrideError(f"{text!r}: expected dotted.field=value")
     key, value = text.split("=", 1)
     path = [p for p in key.strip().split(".") if p]
     if not path:
-        raise ScenarioError(f"--set {text!r}: empty field name")
+        raise OverrideError(f"{text!r}: empty field name")
     try:
         parsed = tomllib.loads(f"v = {value.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
+    except (tomllib.TOMLDecodeError, RecursionError):
         parsed = value.strip()
     return path, parsed
 
@@ -404,40 +509,108 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]
             if nxt is None:
                 nxt = node[part] = {}
             if not isinstance(nxt, dict):
-                raise ScenarioError(f"--set {text!r}: {part!r} is not a table")
+                raise OverrideError(f"{text!r}: {part!r} is not a table")
             node = nxt
         node[path[-1]] = value
     return out
 
 
+def _yaml_loader():
+    """A SafeLoader that refuses aliases (no "billion laughs") and duplicate keys."""
+    import yaml
+
+    class StrictLoader(yaml.SafeLoader):
+        def compose_node(self, parent, index):  # noqa: D102
+            if self.check_event(yaml.AliasEvent):
+                event = self.peek_event()
+                raise ScenarioError(
+                    f"line {event.start_mark.line + 1}: YAML aliases (*{event.anchor}) are not "
+                    f"supported in scenario files; write the values out"
+                )
+            return super().compose_node(parent, index)
+
+        def construct_mapping(self, node, deep=False):  # noqa: D102
+            seen: set[Any] = set()
+            for key_node, _ in node.value:
+                key = self.construct_object(key_node, deep=True)
+                if isinstance(key, list | dict):
+                    continue  # unhashable keys are reported by the base class
+                if key in seen:
+                    raise ScenarioError(
+                        f"line {key_node.start_mark.line + 1}: duplicate key {key!r}"
+                    )
+                seen.add(key)
+            return super().construct_mapping(node, deep=deep)
+
+    return StrictLoader
+
+
+def _json_pairs(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise ScenarioError(f"duplicate key {key!r}")
+        out[key] = value
+    return out
+
+
+def _parse(text: str, suffix: str) -> Any:
+    if suffix == ".toml":
+        return tomllib.loads(text)
+    if suffix in (".yaml", ".yml"):
+        import yaml
+
+        return yaml.load(text, Loader=_yaml_loader())  # noqa: S506 - a SafeLoader subclass
+    return json.loads(text, object_pairs_hook=_json_pairs)
+
+
 def read_raw(path: Path) -> dict[str, Any]:
-    """Parse a TOML, YAML or JSON file into a dictionary (errors name the file)."""
-    if not path.is_file():
-        raise ScenarioError(f"{path}: scenario file not found")
+    """Parse a TOML, YAML or JSON file into a dictionary (errors name the file).
+
+    A UTF-8 byte-order mark is accepted. Refused: a missing file, a folder or other non-regular
+    file (a FIFO would block), a file over :data:`MAX_SCENARIO_FILE_BYTES`, an empty file,
+    duplicate keys, YAML aliases, nesting too deep to parse.
+    """
+    import stat
+
     try:
-        text = path.read_text(encoding="utf-8")
+        st = path.stat()
+    except FileNotFoundError:
+        raise ScenarioError(f"{path}: scenario file not found") from None
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot open the scenario file ({exc.strerror})") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise ScenarioError(f"{path}: is a folder, not a scenario file")
+    if not stat.S_ISREG(st.st_mode):
+        raise ScenarioError(f"{path}: is not a regular file (a FIFO, socket or device)")
+    if st.st_size > MAX_SCENARIO_FILE_BYTES:
+        raise ScenarioError(
+            f"{path}: {st.st_size} bytes is too large for a scenario file "
+            f"(at most {MAX_SCENARIO_FILE_BYTES})"
+        )
+    suffix = path.suffix.lower()
+    if suffix not in (".toml", ".yaml", ".yml", ".json"):
+        raise ScenarioError(f"{path}: unknown scenario format {suffix!r} (use .toml, .yaml, .json)")
+    try:
+        text = path.read_bytes().decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         raise ScenarioError(f"{path}: not a UTF-8 text file ({exc.reason})") from None
-    suffix = path.suffix.lower()
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read the scenario file ({exc.strerror})") from None
     try:
-        if suffix == ".toml":
-            raw = tomllib.loads(text)
-        elif suffix in (".yaml", ".yml"):
-            import yaml
-
-            raw = yaml.safe_load(text) or {}
-        elif suffix == ".json":
-            raw = json.loads(text)
-        else:
-            raise ScenarioError(
-                f"{path}: unknown scenario format {suffix!r} (use .toml, .yaml, .json)"
-            )
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
-        raise ScenarioError(f"{path}: cannot parse: {exc}") from exc
-    except Exception as exc:  # yaml errors
-        if isinstance(exc, ScenarioError):
-            raise
-        raise ScenarioError(f"{path}: cannot parse: {exc}") from exc
+        raw = _parse(text, suffix)
+    except ScenarioError as exc:
+        raise ScenarioError(f"{path}: {exc}") from None
+    except RecursionError:
+        raise ScenarioError(f"{path}: cannot parse: nested too deeply") from None
+    except Exception as exc:  # toml, json and yaml errors
+        reason = str(exc) or type(exc).__name__
+        raise ScenarioError(f"{path}: cannot parse: {reason}") from None
+    if raw is None or raw == {}:
+        raise ScenarioError(
+            f"{path}: the scenario file is empty; give at least one section (run without a "
+            f"scenario file for the embedded default)"
+        )
     if not isinstance(raw, dict):
         raise ScenarioError(f"{path}: the top level must be a table/mapping")
     return raw
@@ -455,7 +628,8 @@ def load_scenario(path: str | Path | None = None, overrides: list[str] | None = 
     Raises
     ------
     ScenarioError
-        Naming the file, the dotted field and the offending value.
+        Naming the file, the dotted field and the offending value (:class:`OverrideError` for a
+        malformed override).
     """
     source = "default scenario" if path is None else str(path)
     raw = default_raw() if path is None else read_raw(Path(path))
@@ -464,6 +638,8 @@ def load_scenario(path: str | Path | None = None, overrides: list[str] | None = 
         return Scenario.model_validate(raw)
     except ValidationError as exc:
         raise ScenarioError(_format_errors(source, exc, raw)) from None
+    except RecursionError:
+        raise ScenarioError(f"{source}: invalid scenario: nested too deeply") from None
 
 
 def json_schema() -> dict[str, Any]:

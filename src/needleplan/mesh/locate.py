@@ -11,22 +11,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from needleplan.errors import NeedleplanError
+from needleplan.errors import PointOutsideMeshError
 from needleplan.mesh.tetmesh import _format_indices
 
+__all__ = ["PointLocator", "PointOutsideMeshError", "barycentric_coordinates", "interpolate"]
 
-class PointOutsideMeshError(NeedleplanError, ValueError):
-    """Points passed to :meth:`PointLocator.locate` with ``strict=True`` lie outside the mesh.
-
-    Attributes
-    ----------
-    indices : numpy.ndarray of int
-        Indices (into the query points) of the points outside.
-    """
-
-    def __init__(self, message: str, indices: NDArray[np.int64]) -> None:
-        super().__init__(message)
-        self.indices = indices
 
 
 def _as_points(points: ArrayLike) -> NDArray[np.float64]:

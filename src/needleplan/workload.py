@@ -1,0 +1,238 @@
+"""Work bounds: what a scenario implies (nodes, elements, steps, targets, memory), checked first.
+
+Every scenario is checked for the work it implies before anything big is built, so that a typo
+(``element_size_mm = 0.034``, ``step_mm = 1e-9``) is refused in well under a second with a
+message naming the fields and the limit, instead of exhausting the machine. The phantom's node
+and element counts follow in closed form from its size and element size; a mesh file is counted
+after reading (its file size is checked before). The caps are the fields of the scenario's
+``limits`` section (:class:`Limits`); a user with a bigger machine raises them there
+(``--set limits.max_nodes=5000000``).
+
+Memory model (measured on the default phantom with the default scipy solver, peak resident
+memory of an insertion, 653 to 14 924 nodes): about 150 MB of libraries, 4 kB per element for
+assembly, and ``14 n^2`` bytes for the sparse factorization's fill-in (n nodes); kept frames for
+the time series add ``56 n + 72 m`` bytes per step. The estimate is conservative for faster
+solvers.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from needleplan.errors import WorkLimitError
+
+#: Caps (defaults of the scenario's ``limits`` section).
+MAX_NODES = 1_000_000
+MAX_ELEMENTS = 6_000_000
+MAX_STEPS = 20_000
+MAX_TARGETS = 10_000
+#: Default memory cap: this fraction of the machine's memory.
+MEMORY_FRACTION = 0.8
+
+_BASE_BYTES = 150e6
+_BYTES_PER_ELEMENT = 4.0e3
+_FILL_BYTES_PER_NODE2 = 14.0
+_MESH_BYTES_PER_NODE = 200.0
+_MESH_BYTES_PER_ELEMENT = 300.0
+
+
+def machine_memory_bytes() -> float:
+    """Physical memory of this machine (or the container's memory limit, if lower), bytes."""
+    total = 8e9
+    try:
+        total = float(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):  # pragma: no cover - non-POSIX
+        pass
+    for cg in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            text = Path(cg).read_text().strip()
+        except OSError:
+            continue
+        if text.isdigit() and 0 < float(text) < total:
+            total = float(text)
+    return total
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Caps on the work one run may imply.
+
+    Attributes
+    ----------
+    max_nodes, max_elements : mesh size
+    max_steps : needle steps of one insertion (depth / step)
+    max_targets : number of targets
+    max_memory_GB : estimated peak memory of one run, GB (None: 80 % of the machine's)
+    """
+
+    max_nodes: int = MAX_NODES
+    max_elements: int = MAX_ELEMENTS
+    max_steps: int = MAX_STEPS
+    max_targets: int = MAX_TARGETS
+    max_memory_GB: float | None = None
+
+    def memory_bytes(self) -> float:
+        """The memory cap in bytes."""
+        if self.max_memory_GB is not None:
+            return self.max_memory_GB * 1e9
+        return MEMORY_FRACTION * machine_memory_bytes()
+
+    def memory_text(self) -> str:
+        """The memory cap, said with where it comes from."""
+        if self.max_memory_GB is not None:
+            return f"limits.max_memory_GB = {self.max_memory_GB:g}"
+        return (
+            f"limits.max_memory_GB (default {self.memory_bytes() / 1e9:.1f}, "
+            f"{MEMORY_FRACTION:.0%} of this machine's {machine_memory_bytes() / 1e9:.1f} GB)"
+        )
+
+
+def _cells(length: float, h: float) -> float:
+    return max(1.0, float(round(length / h))) if h > 0 and math.isfinite(length / h) else math.inf
+
+
+def phantom_counts(size_mm: list[float], element_size_mm: float) -> tuple[float, float]:
+    """Node and element counts (as floats, possibly inf) of the BCC phantom, in closed form.
+
+    ``n_a = max(1, round(L_a / h))`` cells per axis; nodes: cell corners, cell centres and
+    boundary-face centres ``(nx+1)(ny+1)(nz+1) + nx ny nz + 2 (nx ny + ny nz + nz nx)``;
+    elements: 4 per cell face, ``4 (3 nx ny nz + nx ny + ny nz + nz nx)``. Floats, so that
+    absurd sizes give huge numbers (or inf) instead of overflowing.
+    """
+    nx, ny, nz = (_cells(float(L), float(element_size_mm)) for L in size_mm)
+    cells = nx * ny * nz
+    faces2 = nx * ny + ny * nz + nz * nx
+    nodes = (nx + 1) * (ny + 1) * (nz + 1) + cells + 2 * faces2
+    elements = 4 * (3 * cells + faces2)
+    return nodes, elements
+
+
+def step_count(depth_mm: float, step_mm: float) -> float:
+    """Number of needle steps to ``depth_mm`` (as :func:`needleplan.insertion.depth_schedule`)."""
+    ratio = depth_mm / step_mm if step_mm > 0 else math.inf
+    return max(1.0, math.ceil(ratio - 1e-9)) if math.isfinite(ratio) else math.inf
+
+
+def estimate_memory_bytes(
+    n_nodes: float, n_elements: float, steps: float = 0.0, keep_frames: bool = False
+) -> float:
+    """Estimated peak memory (bytes) of one insertion (see the module docstring)."""
+    total = _BASE_BYTES + _BYTES_PER_ELEMENT * n_elements + _FILL_BYTES_PER_NODE2 * n_nodes**2
+    if keep_frames:
+        total += (steps + 1) * (56.0 * n_nodes + 72.0 * n_elements)
+    return total
+
+
+def estimate_mesh_bytes(n_nodes: float, n_elements: float) -> float:
+    """Estimated peak memory (bytes) of building (and checking) a mesh alone."""
+    return _BASE_BYTES + _MESH_BYTES_PER_NODE * n_nodes + _MESH_BYTES_PER_ELEMENT * n_elements
+
+
+def _n(x: float) -> str:
+    if not math.isfinite(x) or x >= 1e15:
+        return "more than 10^15"
+    return f"{x:,.0f}".replace(",", " ")
+
+
+def _gb(x: float) -> str:
+    if not math.isfinite(x) or x >= 1e18:
+        return "more than 10^9"
+    return f"{x / 1e9:,.1f}".replace(",", " ")
+
+
+def check_mesh_counts(
+    n_nodes: float, n_elements: float, limits: Limits, source: str, *, solve: bool = True
+) -> None:
+    """Refuse a mesh of more nodes or elements than the limits, or one that will not fit memory.
+
+    Parameters
+    ----------
+    n_nodes, n_elements : counts (floats allowed, inf for overflowing estimates)
+    limits : Limits
+    source : what determines the counts, e.g. ``"mesh.element_size_mm = 0.3 (mesh.size_mm ...)"``
+    solve : also check the memory of an insertion (not only of building the mesh)
+    """
+    fields = ("mesh",)
+    if n_nodes > limits.max_nodes:
+        raise WorkLimitError(
+            f"{source} gives {_n(n_nodes)} nodes, more than limits.max_nodes = "
+            f"{_n(limits.max_nodes)}; use a coarser mesh, or raise limits.max_nodes",
+            fields=fields,
+            limit="max_nodes",
+        )
+    if n_elements > limits.max_elements:
+        raise WorkLimitError(
+            f"{source} gives {_n(n_elements)} elements, more than limits.max_elements = "
+            f"{_n(limits.max_elements)}; use a coarser mesh, or raise limits.max_elements",
+            fields=fields,
+            limit="max_elements",
+        )
+    need = (estimate_memory_bytes if solve else estimate_mesh_bytes)(n_nodes, n_elements)
+    if need > limits.memory_bytes():
+        raise WorkLimitError(
+            f"{source} gives {_n(n_nodes)} nodes and {_n(n_elements)} elements; "
+            f"{'simulating on' if solve else 'building'} this mesh needs about {_gb(need)} GB "
+            f"of memory, more than {limits.memory_text()}; use a coarser mesh, or raise "
+            f"limits.max_memory_GB",
+            fields=fields,
+            limit="max_memory_GB",
+        )
+
+
+def check_run(
+    n_nodes: float,
+    n_elements: float,
+    depth_mm: float,
+    step_mm: float,
+    n_targets: int,
+    limits: Limits,
+    *,
+    keep_frames: bool = False,
+) -> None:
+    """Refuse an insertion with too many steps or targets, or one whose frames do not fit."""
+    steps = step_count(depth_mm, step_mm)
+    if steps > limits.max_steps:
+        raise WorkLimitError(
+            f"needle.depth_mm = {depth_mm:g} with simulation.step_mm = {step_mm:g} gives "
+            f"{_n(steps)} needle steps, more than limits.max_steps = {_n(limits.max_steps)}; "
+            f"use a larger step, or raise limits.max_steps",
+            fields=("needle.depth_mm", "simulation.step_mm"),
+            limit="max_steps",
+        )
+    if n_targets > limits.max_targets:
+        raise WorkLimitError(
+            f"targets.points_mm has {_n(n_targets)} targets, more than limits.max_targets = "
+            f"{_n(limits.max_targets)}; raise limits.max_targets if you need them",
+            fields=("targets.points_mm",),
+            limit="max_targets",
+        )
+    need = estimate_memory_bytes(n_nodes, n_elements, steps, keep_frames)
+    if need > limits.memory_bytes():
+        frames = " and keeping every step for the time series" if keep_frames else ""
+        raise WorkLimitError(
+            f"{_n(steps)} needle steps (needle.depth_mm = {depth_mm:g}, simulation.step_mm = "
+            f"{step_mm:g}) on {_n(n_nodes)} nodes{frames} need about {_gb(need)} GB of memory, "
+            f"more than {limits.memory_text()}; use a larger step, a coarser mesh"
+            f"{', output.time_series = false' if keep_frames else ''}, or raise "
+            f"limits.max_memory_GB",
+            fields=("needle.depth_mm", "simulation.step_mm", "mesh"),
+            limit="max_memory_GB",
+        )
+
+
+def check_file_size(path: Path, limits: Limits) -> None:
+    """Refuse a mesh file whose size alone exceeds half the memory cap."""
+    try:
+        size = path.stat().st_size
+    except OSError:
+        return  # the reader reports a missing file
+    if size > 0.5 * limits.memory_bytes():
+        raise WorkLimitError(
+            f"mesh.path: {path} is {_gb(size)} GB, too large to read within "
+            f"{limits.memory_text()}; raise limits.max_memory_GB",
+            fields=("mesh.path",),
+            limit="max_memory_GB",
+        )
