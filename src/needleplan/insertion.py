@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from needleplan.errors import InsertionError, SolverError
+from needleplan.errors import InsertionError, MeshError, SolverError, as_index_array
 from needleplan.fem.assembly import Assembler
 from needleplan.fem.constraints import NodalConstraints
 from needleplan.fem.materials import Material
@@ -56,9 +56,9 @@ class Tissue:
     supports: NodalConstraints | None = None
 
     def __post_init__(self) -> None:
-        fixed = np.unique(np.asarray(self.fixed_nodes, dtype=np.int64).reshape(-1))
+        fixed = np.unique(as_index_array(self.fixed_nodes, "fixed_nodes").reshape(-1))
         if fixed.size and (fixed[0] < 0 or fixed[-1] >= self.mesh.n_nodes):
-            raise ValueError(f"fixed_nodes must lie in 0..{self.mesh.n_nodes - 1}")
+            raise MeshError(f"fixed_nodes must lie in 0..{self.mesh.n_nodes - 1}")
         object.__setattr__(self, "fixed_nodes", fixed)
         self.material.parameters(self.mesh.n_elements)  # checks per-element lengths
 

@@ -83,6 +83,8 @@ class FileMesh(_Model):
     path: str
     region_field: str | None = None
     scale_to_mm: PositiveFloat = 1.0
+    file_format: str | None = None  # meshio format name, when the extension does not tell it
+    orient: bool = False  # reorder left-handed tets instead of rejecting them
 
     def resolve(self, base_dir: Path | None = None) -> Path:
         """The mesh file's path; a relative path is taken relative to the scenario file."""
@@ -93,7 +95,12 @@ class FileMesh(_Model):
         """Read the mesh; a relative path is taken relative to the scenario file."""
         from needleplan.mesh.io import read_mesh
 
-        mesh = read_mesh(self.resolve(base_dir), region_field=self.region_field)
+        mesh = read_mesh(
+            self.resolve(base_dir),
+            region_field=self.region_field,
+            file_format=self.file_format,
+            orient=self.orient,
+        )
         if self.scale_to_mm != 1.0:
             mesh = TetMesh(
                 mesh.nodes * self.scale_to_mm,

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from needleplan.errors import MeshError, as_index_array
 from needleplan.fem.assembly import Assembler
 from needleplan.fem.constraints import NodalConstraints
 from needleplan.fem.materials import Material
@@ -69,7 +70,7 @@ def solve_static(
     -------
     StaticResult
     """
-    nodes = np.asarray(dirichlet_nodes, dtype=np.int64).reshape(-1)
+    nodes = as_index_array(dirichlet_nodes, "dirichlet_nodes").reshape(-1)
     values = np.asarray(dirichlet_values, dtype=np.float64)
     if values.shape != (nodes.size, 3):
         raise ValueError(
@@ -77,7 +78,7 @@ def solve_static(
             f"got {values.shape}"
         )
     if nodes.size and (nodes.min() < 0 or nodes.max() >= mesh.n_nodes):
-        raise ValueError(f"dirichlet_nodes must lie in 0..{mesh.n_nodes - 1}")
+        raise MeshError(f"dirichlet_nodes must lie in 0..{mesh.n_nodes - 1}")
     f = None
     if forces is not None:
         f = np.asarray(forces, dtype=np.float64)
@@ -87,7 +88,12 @@ def solve_static(
     if constraints is not None:
         cons = NodalConstraints.concatenate([cons, constraints])
     asm = Assembler(mesh.nodes, mesh.tets, material)
-    eq = solve_equilibrium(asm, cons, f, options=options)
+    if not np.any(cons.values) and (f is None or not np.any(f)):
+        # Nothing loads the body: the reference state is the solution (Newton has no scale).
+        zero = np.zeros((mesh.n_nodes, 3))
+        eq = EquilibriumResult(zero, zero.copy(), zero.copy(), 0, 0, 0)
+    else:
+        eq = solve_equilibrium(asm, cons, f, options=options)
     return StaticResult(
         displacement=eq.displacement,
         reaction=eq.reaction,

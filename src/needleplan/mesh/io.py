@@ -31,7 +31,7 @@ import meshio
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from needleplan.errors import MeshError
+from needleplan.errors import MeshError, MeshFileError
 from needleplan.mesh.tetmesh import TetMesh, _format_indices, signed_volumes
 
 #: Cell-data fields tried, in order, for region labels when none is named.
@@ -210,7 +210,8 @@ def _formats_from_path(path: Path) -> list[str]:
         formats = list(_helpers._filetypes_from_path(path))
     except meshio.ReadError as exc:
         raise MeshError(
-            f"{path}: cannot tell the mesh format from the file name; pass file_format"
+            f"{path}: cannot tell the mesh format from the file name; use an extension meshio "
+            f"knows (.vtu, .vtk, .msh, .xdmf, .mesh, .inp, ...) or give file_format"
         ) from exc
     if "gmsh" in formats:
         formats.remove("gmsh")
@@ -232,7 +233,11 @@ def _meshio_read(path: Path, file_format: str | None) -> meshio.Mesh:
         try:
             return reader(str(path))
         except Exception as exc:  # any reader failure becomes a MeshError
-            problems.append(f"as {fmt}: {type(exc).__name__}: {exc}")
+            reason = str(exc).strip()
+            if reason:
+                problems.append(f"as {fmt}: {type(exc).__name__}: {reason}")
+            else:
+                problems.append(f"as {fmt}: not a valid {fmt} file ({type(exc).__name__})")
     raise MeshError(f"{path}: cannot read the mesh file ({'; '.join(problems)})")
 
 
@@ -263,14 +268,18 @@ def read_mesh(
 
     Raises
     ------
-    FileNotFoundError
-        If the file does not exist.
+    MeshFileError
+        If the file does not exist or is not a regular file (a FileNotFoundError and MeshError).
     MeshError
         If the file cannot be read or does not hold a valid tet mesh; the message names the file.
     """
     p = Path(path)
+    if p.is_dir():
+        raise MeshFileError(f"{p}: is a folder, not a mesh file")
+    if not p.exists():
+        raise MeshFileError(f"mesh file not found: {p}")
     if not p.is_file():
-        raise FileNotFoundError(f"mesh file not found: {p}")
+        raise MeshFileError(f"{p}: is not a regular file (a FIFO, socket or device)")
     return from_meshio(_meshio_read(p, file_format), region_field, str(p), orient=orient)
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from needleplan.errors import MeshError
+from needleplan.errors import MeshError, as_index_array
 
 #: Faces of a tet (a, b, c, d), each ordered so that its normal points out of a positive tet.
 TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
@@ -122,13 +122,13 @@ class TetMesh:
         if bad.size:
             raise MeshError(
                 f"{bad.size} inverted elements (negative volume; node order must be "
-                f"right-handed): {_format_indices(bad)}. If the whole file uses the opposite "
-                f"convention, reorder with needleplan.mesh.io.orient_tets(nodes, tets)."
+                f"right-handed): {_format_indices(bad)}. If the whole mesh uses the opposite "
+                f"convention, read it with orient = true (needleplan.mesh.io.orient_tets)."
             )
         if regions is None:
             regions_a = np.zeros(tets_a.shape[0], dtype=np.int64)
         else:
-            regions_a = np.array(regions, dtype=np.int64, copy=True).reshape(-1)
+            regions_a = as_index_array(regions, "region labels").reshape(-1).copy()
             if regions_a.shape[0] != tets_a.shape[0]:
                 raise MeshError(
                     f"regions must have one label per element ({tets_a.shape[0]}), "
@@ -136,7 +136,7 @@ class TetMesh:
                 )
         sets: dict[str, NDArray[np.int64]] = {}
         for name, idx in (node_sets or {}).items():
-            ia = np.unique(np.asarray(idx, dtype=np.int64).reshape(-1))
+            ia = np.unique(as_index_array(idx, f"node set {name!r}").reshape(-1))
             if ia.size and (ia[0] < 0 or ia[-1] >= n):
                 raise MeshError(f"node set {name!r} references nodes outside 0..{n - 1}")
             ia.setflags(write=False)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from needleplan.errors import InsertionError, NeedlePathError
 from needleplan.mesh.locate import PointLocator, PointOutsideMeshError
 
 Array = NDArray[np.float64]
@@ -28,7 +29,7 @@ class MaterialPoints:
     def __init__(self, reference_points: ArrayLike) -> None:
         p = np.array(reference_points, dtype=np.float64).reshape(-1, 3)
         if not np.all(np.isfinite(p)):
-            raise ValueError("target coordinates must be finite numbers (mm)")
+            raise NeedlePathError("target coordinates must be finite numbers (mm)", field="targets")
         self.reference = p
         self.elements = np.zeros(len(p), dtype=np.int64)
         self.bary = np.zeros((len(p), 4))
@@ -45,9 +46,15 @@ class MaterialPoints:
                 self.reference, strict=True, tol=1e-9
             )
         except PointOutsideMeshError as exc:
-            first = int(exc.indices[0])
-            raise ValueError(
-                f"target {first} at {self.reference[first].tolist()} mm lies outside the tissue"
+            bad = [int(i) + 1 for i in exc.indices]  # numbered from 1, as in the outputs
+            shown = ", ".join(map(str, bad[:5])) + (
+                f" and {len(bad) - 5} more" if len(bad) > 5 else ""
+            )
+            first = bad[0] - 1
+            raise NeedlePathError(
+                f"target(s) {shown} of {len(self)} lie outside the tissue (target {first + 1} at "
+                f"{self.reference[first].tolist()} mm)",
+                field="targets",
             ) from exc
 
     def follow(
@@ -68,8 +75,8 @@ class MaterialPoints:
         )
         if not inside.all():
             first = int(np.flatnonzero(~inside)[0])
-            raise ValueError(
-                f"target {first} at {current_positions[first].tolist()} mm left the tissue"
+            raise InsertionError(
+                f"target {first + 1} at {current_positions[first].tolist()} mm left the tissue"
             )
         self.elements, self.bary = elements, bary
         self.reference = np.einsum("ka,kai->ki", bary, reference_nodes[tets[elements]])
