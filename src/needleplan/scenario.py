@@ -369,6 +369,15 @@ class Scenario(_Model):
     output: OutputConfig = OutputConfig()
     limits: LimitsConfig = LimitsConfig()
 
+    @model_validator(mode="before")
+    @classmethod
+    def _mesh_kind_default(cls, data: Any) -> Any:
+        # a [mesh] table without ``kind`` is the phantom (the field's default)
+        if isinstance(data, dict) and isinstance(data.get("mesh"), dict):
+            if "kind" not in data["mesh"]:
+                data = {**data, "mesh": {"kind": "phantom", **data["mesh"]}}
+        return data
+
     @classmethod
     def default(cls) -> Scenario:
         """The embedded default scenario (the paper's set 5)."""
