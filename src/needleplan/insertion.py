@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from needleplan.errors import NeedleplanError, SolverError
+from needleplan.errors import InsertionError, MeshError, SolverError, as_index_array
 from needleplan.fem.constraints import NodalConstraints
 from needleplan.fem.materials import Material
 from needleplan.fem.newton import NewtonOptions, solve_equilibrium
@@ -36,10 +36,6 @@ from needleplan.needle.targets import MaterialPoints
 
 Array = NDArray[np.float64]
 log = logging.getLogger(__name__)
-
-
-class InsertionError(NeedleplanError, RuntimeError):
-    """The insertion cannot start or continue (no surface node at the entry, bad targets, ...)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -64,9 +60,9 @@ class Tissue:
     element: str = "linear_tet"
 
     def __post_init__(self) -> None:
-        fixed = np.unique(np.asarray(self.fixed_nodes, dtype=np.int64).reshape(-1))
+        fixed = np.unique(as_index_array(self.fixed_nodes, "fixed_nodes").reshape(-1))
         if fixed.size and (fixed[0] < 0 or fixed[-1] >= self.mesh.n_nodes):
-            raise ValueError(f"fixed_nodes must lie in 0..{self.mesh.n_nodes - 1}")
+            raise MeshError(f"fixed_nodes must lie in 0..{self.mesh.n_nodes - 1}")
         object.__setattr__(self, "fixed_nodes", fixed)
         self.material.parameters(self.mesh.n_elements)  # checks per-element lengths
         if self.element not in ELEMENTS:
@@ -329,8 +325,11 @@ class _Insertion:
         node = self.relocate(self.p.copy(), eligible, 1.5 * self.h)
         if node is None:
             raise InsertionError(
-                f"no free surface node within {1.5 * self.h:.2f} mm of the insertion point "
-                f"{self.p.tolist()} mm: is the point on the tissue surface?"
+                f"the needle cannot enter at the insertion point {self.p.tolist()} mm: no "
+                f"surface node within {1.5 * self.h:.2f} mm of it can be moved onto it (the "
+                f"point is off the tissue surface, the nodes there are held by the supports, or "
+                f"moving one would make an element's dihedral angle smaller than the "
+                f"mesh-quality guard min_dihedral_deg = {self.settings.min_dihedral_deg} deg)"
             )
         self.state[node] = NodeState.TIP
         self.axial[node] = 0.0
