@@ -260,16 +260,16 @@ class SimulationConfig(_Model):
     pickup_radius_elements: PositiveFloat = 0.75
     friction_length_cap_elements: PositiveFloat = 1.0
     min_dihedral_deg: Annotated[float, Field(ge=0, lt=60)] = 5.0
-    linear_solver: str = "scipy"
+    linear_solver: str = "auto"  # "auto" (Pardiso if installed, else scipy), "scipy", "pardiso"
     modified_newton: bool = True  # reuse the factorized tangent while it converges fast
 
     @field_validator("linear_solver")
     @classmethod
     def _known_solver(cls, v: str) -> str:
-        from needleplan.fem.linsolve import _REGISTRY
+        from needleplan.fem.linsolve import linear_solver_names
 
-        if v not in _REGISTRY:
-            raise ValueError(f"unknown linear solver {v!r}; known: {sorted(_REGISTRY)}")
+        if v not in linear_solver_names():
+            raise ValueError(f"unknown linear solver {v!r}; known: {linear_solver_names()}")
         return v
 
     def settings(self, keep_frames: bool = False) -> InsertionSettings:

@@ -1,109 +1,339 @@
-"""Pluggable sparse direct solvers: ``factorize(name, A)`` returns a callable ``solve(b)``.
+"""Sparse direct solvers as values: ``solver.factorize(A)`` returns a callable ``solve(b)``.
 
-``"scipy"`` (default, SuperLU, always available) and ``"pardiso"`` (MKL via the optional
-``pypardiso`` package: ``pip install needleplan[fast]``). Register your own with
-``register_linear_solver(name, factory)``, where ``factory(A) -> solve``. Registrations live in
-the process that makes them: for work in spawned worker processes (``needleplan reproduce``,
-Dask), register at import time of a module that the workers import too.
+A linear solver is any object with a ``factorize(matrix) -> solve`` method (the
+:class:`LinearSolver` protocol); ``solve(b)`` returns x with ``A x = b`` for b of shape (n,) or
+(n, k). Pass solver objects wherever a solver is asked for (``NewtonOptions(linear_solver=...)``),
+or a name of the registry below, which is a thin layer over such objects:
+
+- ``"scipy"``: :class:`ScipySolver`, SuperLU from scipy, always available; symmetric mode with a
+  fill-reducing ordering, an LU with partial pivoting as fallback on indefinite matrices;
+- ``"pardiso"``: :class:`needleplan.fem.pardiso.PardisoSolver`, MKL Pardiso through the optional
+  package ``pypardiso`` (``pip install 'needleplan[fast]'``), symmetric indefinite;
+- ``"auto"`` (the default): the fastest of these that is installed (Pardiso, else scipy).
+
+The factors our solvers return (:class:`Factor`) also tell ``negative_eigenvalues`` (the inertia
+of a symmetric matrix: 0 on a stable equilibrium) where the factorization provides it.
+
+Solvers may do work once per sparsity pattern (``analyse(matrix)``: a fill-reducing ordering,
+Pardiso's symbolic factorization) and reuse it for every matrix with that pattern;
+``factorize`` calls it by itself. ``register_linear_solver(name, solver)`` adds a solver object,
+or a plain ``factory(A) -> solve`` function, under a name. Registrations live in the process that
+makes them: for work in spawned worker processes (``needleplan reproduce``, Dask), register at
+import time of a module that the workers import too, or pass the solver object itself (picklable).
 """
 
 from __future__ import annotations
 
+import hashlib
+import logging
+from collections import OrderedDict
 from collections.abc import Callable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
 from needleplan.errors import SolverError
 
-Solve = Callable[[NDArray[np.float64]], NDArray[np.float64]]
+Array = NDArray[np.float64]
+Solve = Callable[[Array], Array]
 Factory = Callable[[sp.csr_matrix], Solve]
-
-_REGISTRY: dict[str, Factory] = {}
-
-
-def register_linear_solver(name: str, factory: Factory) -> None:
-    """Make ``factory(A) -> solve`` available under ``name``."""
-    _REGISTRY[name] = factory
+log = logging.getLogger(__name__)
 
 
-def available_linear_solvers() -> list[str]:
-    """Names of the registered solvers whose backing library is importable."""
-    names = []
-    for name in _REGISTRY:
-        if name == "pardiso":
-            try:
-                import pypardiso  # noqa: F401
-            except ImportError:
-                continue
-        names.append(name)
-    return names
+@runtime_checkable
+class LinearSolver(Protocol):
+    """What the Newton solver needs: factor a square sparse matrix, get a ``solve(b)`` back."""
+
+    def factorize(self, matrix: sp.spmatrix) -> Solve:
+        """Factor ``matrix`` (n, n); the returned callable maps b (n,) or (n, k) to x."""
+        ...
 
 
-def factorize(name: str, matrix: sp.spmatrix) -> Solve:
-    """Factor the square sparse ``matrix`` with solver ``name``; returns ``solve(b)``."""
-    try:
-        factory = _REGISTRY[name]
-    except KeyError:
-        raise ValueError(
-            f"unknown linear solver {name!r}; available: {sorted(_REGISTRY)}"
-        ) from None
-    return factory(matrix)
+class Factor:
+    """A factorized matrix: ``factor(b)`` solves ``A x = b``.
+
+    Attributes
+    ----------
+    n : int
+        Size of the matrix.
+    negative_eigenvalues : int or None
+        Number of negative eigenvalues of the (symmetric) matrix, from the factorization's
+        inertia; None when the factorization does not provide it (unsymmetric or pivoted LU).
+    """
+
+    def __init__(
+        self,
+        solve: Solve,
+        n: int,
+        negative_eigenvalues: int | None | Callable[[], int | None] = None,
+    ) -> None:
+        self._solve = solve
+        self.n = n
+        self._neg = negative_eigenvalues
+
+    def __call__(self, b: Array) -> Array:
+        b = np.asarray(b, dtype=np.float64)
+        if b.shape[0] != self.n:
+            raise ValueError(f"right-hand side has {b.shape[0]} rows, the matrix {self.n}")
+        return self._solve(b)
+
+    @property
+    def negative_eigenvalues(self) -> int | None:
+        if callable(self._neg):
+            self._neg = self._neg()
+        return self._neg
 
 
-def _singular_error() -> SolverError:
+def pattern_key(matrix: sp.csr_matrix | sp.csc_matrix) -> bytes:
+    """A digest of the shape and sparsity pattern of a compressed sparse matrix."""
+    h = hashlib.blake2b(digest_size=16)
+    h.update(np.asarray(matrix.shape, dtype=np.int64).tobytes())
+    h.update(np.ascontiguousarray(matrix.indptr).tobytes())
+    h.update(np.ascontiguousarray(matrix.indices).tobytes())
+    return h.digest()
+
+
+def singular_error(detail: str = "") -> SolverError:
+    """The error raised for a (numerically) singular tangent."""
     return SolverError(
         "the tangent stiffness matrix is singular: the body can move rigidly (fix enough "
-        "nodes to remove rigid-body motion) or the state is unstable",
+        "nodes to remove rigid-body motion) or the state is unstable" + detail,
         reason="linear_solver",
     )
 
 
-def _scipy_superlu(matrix: sp.spmatrix) -> Solve:
-    A = sp.csc_matrix(matrix)
-    try:
-        # The tangent is symmetric (and positive definite on stable states): symmetric ordering
-        # with diagonal pivoting first, as it is several times faster than the general path.
-        lu = spla.splu(
-            A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
-        )
-    except RuntimeError:
+def _check_square(matrix: sp.spmatrix) -> None:
+    if matrix.ndim != 2 or matrix.shape[0] != matrix.shape[1]:
+        raise ValueError(f"the matrix must be square, got shape {matrix.shape}")
+
+
+class ScipySolver:
+    """SuperLU (scipy) in symmetric mode with a fill-reducing ordering; always available.
+
+    The tangent is symmetric (and positive definite on stable states), so the factorization
+    first runs SuperLU's symmetric mode (the same symmetric permutation of rows and columns, no
+    off-diagonal pivoting) and accepts it when its backward error on a probe vector is at
+    round-off level; otherwise (indefinite, badly conditioned) a general LU with partial
+    pivoting (COLAMD) is used.
+
+    Parameters
+    ----------
+    ordering : ``"auto"``, ``"metis"``, ``"rcm"``, ``"mmd"`` or ``"colamd"``
+        Fill-reducing ordering. ``"metis"`` (nested dissection, optional package ``pymetis``)
+        and ``"rcm"`` (reverse Cuthill-McKee) are computed here once per sparsity pattern and
+        applied symmetrically before SuperLU (which then keeps the order); ``"mmd"`` and
+        ``"colamd"`` are SuperLU's own (``MMD_AT_PLUS_A``, ``COLAMD``), recomputed at every
+        factorization. ``"auto"``: ``"metis"`` when pymetis is installed, else ``"mmd"``.
+    cache_patterns : int
+        How many sparsity patterns keep their ordering.
+    """
+
+    orderings = ("auto", "metis", "rcm", "mmd", "colamd")
+
+    def __init__(self, ordering: str = "auto", cache_patterns: int = 64) -> None:
+        if ordering not in self.orderings:
+            raise ValueError(f"unknown ordering {ordering!r}; known: {list(self.orderings)}")
+        self.ordering = ordering
+        self.cache_patterns = int(cache_patterns)
+        self._cache: OrderedDict[bytes, NDArray[np.int64]] = OrderedDict()
+
+    def __repr__(self) -> str:
+        return f"ScipySolver(ordering={self.ordering!r})"
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"ordering": self.ordering, "cache_patterns": self.cache_patterns}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(**state)  # type: ignore[misc]
+
+    def resolved_ordering(self) -> str:
+        """The ordering actually used (``"auto"`` resolved)."""
+        if self.ordering != "auto":
+            return self.ordering
+        from needleplan.fem.ordering import have_metis
+
+        return "metis" if have_metis() else "mmd"
+
+    def analyse(self, matrix: sp.spmatrix) -> NDArray[np.int64] | None:
+        """The fill-reducing permutation of ``matrix``'s pattern (cached), or None for SuperLU's."""
+        method = self.resolved_ordering()
+        if method in ("mmd", "colamd"):
+            return None
+        A = sp.csr_matrix(matrix)
+        key = pattern_key(A)
+        perm = self._cache.get(key)
+        if perm is None:
+            from needleplan.fem.ordering import fill_reducing_permutation
+
+            perm = fill_reducing_permutation(A, method)
+            self._cache[key] = perm
+            while len(self._cache) > self.cache_patterns:
+                self._cache.popitem(last=False)
+        else:
+            self._cache.move_to_end(key)
+        return perm
+
+    def factorize(self, matrix: sp.spmatrix) -> Factor:
+        """Factor the square sparse ``matrix``; returns a :class:`Factor`."""
+        import scipy.sparse.linalg as spla
+
+        _check_square(matrix)
+        n = matrix.shape[0]
+        method = self.resolved_ordering()
+        perm = self.analyse(matrix)
+        A = sp.csc_matrix(matrix)
+        Ap = A if perm is None else sp.csc_matrix(A[perm][:, perm])
+        spec = {"metis": "NATURAL", "rcm": "NATURAL", "mmd": "MMD_AT_PLUS_A", "colamd": "COLAMD"}
         lu = None
-    if lu is not None:
-        # Without pivoting the factorization can be unstable on an indefinite matrix: accept it
-        # only if its backward error on a probe vector is at round-off level.
-        probe = np.ones(A.shape[0])
-        x = lu.solve(probe)
-        scale = float(abs(A).sum(axis=1).max()) * float(np.abs(x).max()) + 1.0
-        if np.all(np.isfinite(x)) and float(np.abs(A @ x - probe).max()) <= 1e-10 * scale:
-            return lu.solve
-    try:
-        lu = spla.splu(A, permc_spec="COLAMD")
-    except RuntimeError as exc:  # exactly singular matrix
-        raise _singular_error() from exc
-    return lu.solve
+        if method != "colamd":
+            try:
+                lu = spla.splu(
+                    Ap,
+                    permc_spec=spec[method],
+                    diag_pivot_thresh=0.0,
+                    options={"SymmetricMode": True},
+                )
+            except RuntimeError:
+                lu = None
+        if lu is not None:
+            # Without pivoting the factorization can be unstable on an indefinite matrix:
+            # accept it only if its backward error on a probe vector is at round-off level.
+            probe = np.ones(n)
+            x = lu.solve(probe)
+            scale = float(abs(Ap).sum(axis=1).max()) * float(np.abs(x).max()) + 1.0
+            if not (np.all(np.isfinite(x)) and float(np.abs(Ap @ x - probe).max()) <= 1e-10 * scale):
+                lu = None
+        symmetric = lu is not None
+        if lu is None:
+            try:
+                lu = spla.splu(Ap, permc_spec="COLAMD")
+            except RuntimeError as exc:  # exactly singular matrix
+                raise singular_error() from exc
+        lu_ = lu
+
+        if perm is None:
+            solve: Solve = lu_.solve
+        else:
+            inverse = np.empty_like(perm)
+            inverse[perm] = np.arange(n)
+
+            def solve(b: Array) -> Array:
+                return lu_.solve(np.ascontiguousarray(b[perm]))[inverse]
+
+        def inertia() -> int | None:
+            # symmetric mode: A_p = L U with U = D L^T and equal row and column permutations,
+            # so the signs of U's diagonal are the signs of the eigenvalues (Sylvester).
+            if not symmetric or not np.array_equal(lu_.perm_r, lu_.perm_c):
+                return None
+            return int(np.count_nonzero(lu_.U.diagonal() < 0))
+
+        return Factor(solve, n, inertia)
 
 
-def _pardiso(matrix: sp.spmatrix) -> Solve:
-    try:
-        import pypardiso
-    except ImportError as exc:  # pragma: no cover - optional
-        raise ImportError(
-            "linear solver 'pardiso' needs the optional package pypardiso: "
-            "pip install 'needleplan[fast]'"
-        ) from exc
-    A = sp.csr_matrix(matrix)
-    solver = pypardiso.PyPardisoSolver(mtype=11)
-    solver.set_iparm(1, 1)
-    solver.factorize(A)
+class FunctionSolver:
+    """Adapter of a plain ``factory(A) -> solve`` function to the :class:`LinearSolver` protocol."""
 
-    def solve(b: NDArray[np.float64]) -> NDArray[np.float64]:
-        return np.asarray(solver.solve(A, b)).reshape(-1)
+    def __init__(self, factory: Factory) -> None:
+        self.factory = factory
 
-    return solve
+    def __repr__(self) -> str:
+        return f"FunctionSolver({getattr(self.factory, '__name__', self.factory)!r})"
+
+    def factorize(self, matrix: sp.spmatrix) -> Solve:
+        """``factory(matrix)``."""
+        return self.factory(sp.csr_matrix(matrix))
 
 
-register_linear_solver("scipy", _scipy_superlu)
-register_linear_solver("pardiso", _pardiso)
+class AutoSolver:
+    """The fastest installed solver: Pardiso when ``pypardiso`` loads, else :class:`ScipySolver`.
+
+    Resolved on first use in each process (so a pickled ``"auto"`` picks what the worker has).
+    """
+
+    def __init__(self) -> None:
+        self._chosen: LinearSolver | None = None
+
+    def __repr__(self) -> str:
+        return "AutoSolver()"
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self._chosen = None
+
+    def chosen(self) -> LinearSolver:
+        """The solver this resolves to in this process."""
+        if self._chosen is None:
+            from needleplan.fem.pardiso import pardiso_available
+
+            name = "pardiso" if pardiso_available() else "scipy"
+            self._chosen = _REGISTRY[name]
+            log.debug("linear solver 'auto' is %r", self._chosen)
+        return self._chosen
+
+    def factorize(self, matrix: sp.spmatrix) -> Solve:
+        """Factor with the chosen solver."""
+        return self.chosen().factorize(matrix)
+
+
+_REGISTRY: dict[str, LinearSolver] = {}
+
+
+def register_linear_solver(name: str, solver: LinearSolver | Factory) -> None:
+    """Make ``solver`` (an object with ``factorize``, or a ``factory(A) -> solve``) a name."""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"a solver name must be a non-empty string, got {name!r}")
+    if not isinstance(solver, LinearSolver):
+        if not callable(solver):
+            raise TypeError(f"solver {name!r} must have a factorize method or be callable")
+        solver = FunctionSolver(solver)
+    _REGISTRY[name] = solver
+
+
+def linear_solver_names() -> list[str]:
+    """Every registered name (whether or not its library is installed)."""
+    return sorted(_REGISTRY)
+
+
+def available_linear_solvers() -> list[str]:
+    """Names of the registered solvers whose backing library is importable."""
+    from needleplan.fem.pardiso import PardisoSolver, pardiso_available
+
+    return [
+        name
+        for name, solver in _REGISTRY.items()
+        if not isinstance(solver, PardisoSolver) or pardiso_available()
+    ]
+
+
+def get_linear_solver(spec: str | LinearSolver) -> LinearSolver:
+    """The solver object for a registered name, or ``spec`` itself if it is a solver."""
+    if isinstance(spec, str):
+        try:
+            return _REGISTRY[spec]
+        except KeyError:
+            raise ValueError(
+                f"unknown linear solver {spec!r}; available: {sorted(_REGISTRY)}"
+            ) from None
+    if isinstance(spec, LinearSolver):
+        return spec
+    raise TypeError(f"a linear solver is a name or an object with factorize(), got {spec!r}")
+
+
+def factorize(solver: str | LinearSolver, matrix: sp.spmatrix) -> Solve:
+    """Factor the square sparse ``matrix`` with ``solver`` (name or object); returns ``solve(b)``."""
+    return get_linear_solver(solver).factorize(matrix)
+
+
+def _register_builtins() -> None:
+    from needleplan.fem.pardiso import PardisoSolver
+
+    register_linear_solver("scipy", ScipySolver())
+    register_linear_solver("pardiso", PardisoSolver())
+    register_linear_solver("auto", AutoSolver())
+
+
+_register_builtins()

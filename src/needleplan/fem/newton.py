@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from needleplan.errors import ConvergenceError, ElementInversionError, SolverError
 from needleplan.fem.assembly import Assembler
 from needleplan.fem.constraints import NodalConstraints
-from needleplan.fem.linsolve import factorize
+from needleplan.fem.linsolve import LinearSolver, factorize
 
 Array = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -43,7 +43,8 @@ class NewtonOptions:
     max_iterations : Newton iterations per load increment before a cut-back.
     max_cutbacks : halvings of the load increment before giving up.
     line_search_steps : halvings allowed to keep J > 0 and reduce the residual.
-    linear_solver : name in :mod:`needleplan.fem.linsolve`.
+    linear_solver : a :class:`~needleplan.fem.linsolve.LinearSolver` object or a registered name
+        (default ``"auto"``: Pardiso when installed, else scipy's SuperLU).
     reuse_factorization : modified Newton: keep the factorized tangent (also across solves with
         the same constrained dofs) while each iteration reduces the residual at least by the
         factor ``reuse_max_ratio``; refactor at the current state otherwise. Exact Newton
@@ -56,7 +57,7 @@ class NewtonOptions:
     max_iterations: int = 25
     max_cutbacks: int = 12
     line_search_steps: int = 12
-    linear_solver: str = "scipy"
+    linear_solver: str | LinearSolver = "auto"
     reuse_factorization: bool = False
     reuse_max_ratio: float = 0.2
 
@@ -148,6 +149,7 @@ class _Increment:
             _, K = self.asm.force_and_tangent(u)
         K_loc = (self.T.T @ K @ self.T).tocsr() if self.T is not None else K
         K_f = K_loc[self.free]
+        self.fact = None  # free the old factorization before computing the next
         solve = factorize(self.opt.linear_solver, K_f[:, self.free]) if self.free.size else None
         self.fact = Factorization(self.key, solve, K_f[:, self.pd])
         self.factorizations += 1

@@ -1,0 +1,354 @@
+"""MKL Pardiso as a :class:`~needleplan.fem.linsolve.LinearSolver` (optional: ``needleplan[fast]``).
+
+The MKL runtime comes with the optional package ``pypardiso`` (BSD licence; MKL itself under
+Intel's Simplified Software Licence), which is used only to find and load ``mkl_rt`` once per
+process; the solver then drives Pardiso's phases itself:
+
+- matrix type ``-2`` (real symmetric indefinite, Bunch-Kaufman pivoting; only the upper triangle
+  is passed): as fast as Cholesky on the positive definite tangents of stable states, and it
+  neither fails on the indefinite tangents met far from equilibrium nor hides them: the number
+  of negative eigenvalues is reported (``Factor.negative_eigenvalues``). A matrix that is not
+  symmetric (checked with random probes) is factored as a general one (type 11) instead;
+- Pardiso's default parameters (``pardisoinit``: METIS nested dissection, 2x2 pivots) with
+  zero-based indices;
+- the symbolic analysis is kept per handle and reused (numeric phase only) when the next matrix
+  has the same sparsity pattern;
+- a factorization's MKL memory is released as soon as its ``solve`` is dropped (the handle's
+  numeric factor is freed; at most ``keep_idle`` handles keep their symbolic analysis for
+  reuse).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import threading
+import weakref
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from needleplan.fem.linsolve import Factor, pattern_key, singular_error
+
+Array = NDArray[np.float64]
+log = logging.getLogger(__name__)
+
+_LIB: Any = None
+_LIB_ERROR: str | None = None
+_LIB_LOCK = threading.Lock()
+
+
+def _load() -> Any:
+    """The loaded ``mkl_rt`` library (found by pypardiso), with the prototypes set; cached."""
+    global _LIB, _LIB_ERROR
+    with _LIB_LOCK:
+        if _LIB is None and _LIB_ERROR is None:
+            try:
+                import pypardiso
+
+                lib = pypardiso.PyPardisoSolver().libmkl
+                pt = ctypes.POINTER(ctypes.c_int64)
+                i32 = ctypes.POINTER(ctypes.c_int32)
+                lib.pardiso.argtypes = [pt, i32, i32, i32, i32, i32, ctypes.c_void_p, i32, i32,
+                                        i32, i32, i32, i32, ctypes.c_void_p, ctypes.c_void_p, i32]
+                lib.pardiso.restype = None
+                lib.pardisoinit.argtypes = [pt, i32, i32]
+                lib.pardisoinit.restype = None
+                _LIB = lib
+            except (ImportError, OSError, AttributeError) as exc:
+                _LIB_ERROR = f"{type(exc).__name__}: {exc}"
+    if _LIB is None:
+        raise ImportError(
+            "linear solver 'pardiso' needs the optional package pypardiso (with MKL): "
+            f"pip install 'needleplan[fast]' ({_LIB_ERROR})"
+        )
+    return _LIB
+
+
+def pardiso_available() -> bool:
+    """Whether MKL Pardiso can be loaded (``pypardiso`` installed and ``mkl_rt`` found)."""
+    try:
+        _load()
+    except ImportError:
+        return False
+    return True
+
+
+_ERRORS = {
+    -1: "input inconsistent",
+    -2: "not enough memory",
+    -3: "reordering problem",
+    -4: "zero pivot, numerical factorization problem",
+    -5: "unclassified (internal) error",
+    -6: "reordering failed",
+    -7: "diagonal matrix is singular",
+    -8: "32-bit integer overflow problem",
+    -9: "not enough memory for out-of-core solver",
+    -10: "error opening out-of-core files",
+    -11: "read/write error with out-of-core files",
+    -12: "wrong pardiso_64 parameter",
+}
+
+
+class _Handle:
+    """One Pardiso instance (``pt``): a symbolic analysis and at most one numeric factor."""
+
+    def __init__(self, mtype: int) -> None:
+        self.mtype = mtype
+        self.pt = np.zeros(64, dtype=np.int64)
+        self.iparm = np.zeros(64, dtype=np.int32)
+        self.key: bytes | None = None  # pattern of the analysis held
+        self.matrix: sp.csr_matrix | None = None  # arrays Pardiso may read again in solves
+        self.factored = False
+        self.n = 0
+
+    def call(self, phase: int, matrix: sp.csr_matrix | None, b: Array | None = None) -> Array | None:
+        lib = _load()
+        i32 = ctypes.c_int32
+        err = i32(0)
+        A = matrix if matrix is not None else self.matrix
+        if A is None:
+            data = ia = ja = None
+            n = max(self.n, 1)
+        else:
+            data = A.data.ctypes.data_as(ctypes.c_void_p)
+            ia = A.indptr.ctypes.data_as(ctypes.POINTER(i32))
+            ja = A.indices.ctypes.data_as(ctypes.POINTER(i32))
+            n = A.shape[0]
+        nrhs = 1
+        x = None
+        if b is not None:
+            nrhs = 1 if b.ndim == 1 else b.shape[1]
+            x = np.zeros_like(b)
+        lib.pardiso(
+            self.pt.ctypes.data_as(ctypes.POINTER(ctypes.c_int64)),
+            ctypes.byref(i32(1)),  # maxfct
+            ctypes.byref(i32(1)),  # mnum
+            ctypes.byref(i32(self.mtype)),
+            ctypes.byref(i32(phase)),
+            ctypes.byref(i32(n)),
+            data,
+            ia,
+            ja,
+            None,  # perm
+            ctypes.byref(i32(nrhs)),
+            self.iparm.ctypes.data_as(ctypes.POINTER(i32)),
+            ctypes.byref(i32(0)),  # msglvl
+            None if b is None else b.ctypes.data_as(ctypes.c_void_p),
+            None if x is None else x.ctypes.data_as(ctypes.c_void_p),
+            ctypes.byref(err),
+        )
+        if err.value != 0:
+            text = _ERRORS.get(err.value, "unknown error")
+            if err.value in (-4, -7):
+                raise singular_error(f" (Pardiso error {err.value}: {text})")
+            raise RuntimeError(f"Pardiso phase {phase} failed: error {err.value} ({text})")
+        return x
+
+    def init(self) -> None:
+        """Fresh handle with Pardiso's default parameters for the matrix type, 0-based indices."""
+        lib = _load()
+        self.pt[:] = 0
+        self.iparm[:] = 0
+        lib.pardisoinit(
+            self.pt.ctypes.data_as(ctypes.POINTER(ctypes.c_int64)),
+            ctypes.byref(ctypes.c_int32(self.mtype)),
+            self.iparm.ctypes.data_as(ctypes.POINTER(ctypes.c_int32)),
+        )
+        self.iparm[0] = 1  # use the values in iparm (the defaults just set) ...
+        self.iparm[34] = 1  # ... with zero-based ia/ja
+        self.key = None
+        self.factored = False
+
+    def release_factor(self) -> None:
+        """Free the numeric factor (phase 0), keep the symbolic analysis."""
+        if self.factored:
+            self.call(0, None)
+            self.factored = False
+        self.matrix = None
+
+    def free(self) -> None:
+        """Free all memory of this handle (phase -1)."""
+        if self.key is not None or self.factored:
+            self.call(-1, None)
+        self.key = None
+        self.factored = False
+        self.matrix = None
+
+
+def _is_symmetric(A: sp.csr_matrix, rng: np.random.Generator) -> bool:
+    """Random-probe test of A = A^T to round-off: y.(A x) against x.(A y)."""
+    n = A.shape[0]
+    x, y = rng.standard_normal(n), rng.standard_normal(n)
+    Ax, Ay = A @ x, A @ y
+    scale = float(np.linalg.norm(Ax) * np.linalg.norm(y) + np.linalg.norm(Ay) * np.linalg.norm(x))
+    return abs(float(y @ Ax) - float(x @ Ay)) <= 1e-12 * scale + 1e-300
+
+
+class PardisoSolver:
+    """MKL Pardiso (see the module docstring); needs ``pip install 'needleplan[fast]'``.
+
+    Parameters
+    ----------
+    symmetric : bool
+        Treat matrices as symmetric (matrix type -2, upper triangle) when they are; unsymmetric
+        ones always fall back to the general type 11.
+    keep_idle : int
+        Handles of dropped factorizations kept (factor freed, symbolic analysis kept) so that
+        the next matrix with the same pattern skips the analysis.
+
+    The object itself holds no MKL state when pickled: workers start with empty handles.
+    """
+
+    def __init__(self, symmetric: bool = True, keep_idle: int = 2) -> None:
+        self.symmetric = bool(symmetric)
+        self.keep_idle = int(keep_idle)
+        self._idle: list[_Handle] = []
+        self._lock = threading.Lock()
+        self._rng = np.random.default_rng(12345)
+        self.analyses = 0  # symbolic analyses done by this object
+        self.factorizations = 0
+
+    def __repr__(self) -> str:
+        return f"PardisoSolver(symmetric={self.symmetric}, keep_idle={self.keep_idle})"
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"symmetric": self.symmetric, "keep_idle": self.keep_idle}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(**state)  # type: ignore[misc]
+
+    def __del__(self) -> None:
+        for h in getattr(self, "_idle", []):
+            try:
+                h.free()
+            except Exception:  # noqa: BLE001 - interpreter shutdown
+                pass
+
+    # ------------------------------------------------------------------ handle pool
+    def _take(self, key: bytes, mtype: int) -> _Handle:
+        with self._lock:
+            for i, h in enumerate(self._idle):
+                if h.key == key and h.mtype == mtype:
+                    return self._idle.pop(i)
+            if self._idle and self._idle[0].mtype == mtype:
+                h = self._idle.pop(0)  # the oldest idle one: drop its analysis
+                h.free()
+                h.init()
+                return h
+        h = _Handle(mtype)
+        h.init()
+        return h
+
+    def _give_back(self, h: _Handle) -> None:
+        try:
+            h.release_factor()
+        except Exception:  # noqa: BLE001 - finalizer: never raise
+            h.key = None
+        with self._lock:
+            self._idle.append(h)
+            while len(self._idle) > self.keep_idle:
+                old = self._idle.pop(0)
+                try:
+                    old.free()
+                except Exception:  # noqa: BLE001
+                    pass
+
+    def release(self) -> None:
+        """Free the idle handles' memory now."""
+        with self._lock:
+            idle, self._idle = self._idle, []
+        for h in idle:
+            h.free()
+
+    # ------------------------------------------------------------------ factorization
+    def prepare(self, matrix: sp.spmatrix) -> tuple[sp.csr_matrix, int]:
+        """The matrix as Pardiso reads it (upper triangle for symmetric) and its type."""
+        A = sp.csr_matrix(matrix, dtype=np.float64)
+        if A.shape[0] != A.shape[1]:
+            raise ValueError(f"the matrix must be square, got shape {A.shape}")
+        if not np.all(np.isfinite(A.data)):
+            raise singular_error(" (non-finite entries)")
+        n = A.shape[0]
+        mtype = -2 if self.symmetric and _is_symmetric(A, self._rng) else 11
+        if mtype == -2:
+            A = sp.triu(A, format="csr")
+            A.sum_duplicates()
+            A.sort_indices()
+            # Symmetric types need every diagonal entry stored, even a zero one.
+            starts = A.indptr[:-1]
+            has_diag = (np.diff(A.indptr) > 0) & (
+                A.indices[np.minimum(starts, max(A.nnz - 1, 0))] == np.arange(n)
+            )
+            if not np.all(has_diag):
+                missing = np.flatnonzero(~has_diag)
+                coo = A.tocoo()
+                A = sp.csr_matrix(
+                    (
+                        np.r_[coo.data, np.zeros(missing.size)],
+                        (np.r_[coo.row, missing], np.r_[coo.col, missing]),
+                    ),
+                    shape=(n, n),
+                )
+                A.sort_indices()
+        else:
+            A = A.copy()
+            A.sum_duplicates()
+            A.sort_indices()
+            if np.any(np.diff(A.indptr) == 0):
+                raise singular_error(" (an empty row)")
+        A.indptr = A.indptr.astype(np.int32)
+        A.indices = A.indices.astype(np.int32)
+        return A, mtype
+
+    def analyse(self, matrix: sp.spmatrix) -> None:
+        """Do the symbolic analysis of ``matrix``'s pattern now (kept in an idle handle)."""
+        A, mtype = self.prepare(matrix)
+        h = self._take(pattern_key(A), mtype)
+        if h.key is None:
+            h.call(11, A)
+            h.key = pattern_key(A)
+            h.n = A.shape[0]
+            self.analyses += 1
+        self._give_back(h)
+
+    def factorize(self, matrix: sp.spmatrix) -> Factor:
+        """Factor ``matrix`` (square, sparse); the factor is freed when the result is dropped."""
+        A, mtype = self.prepare(matrix)
+        n = A.shape[0]
+        key = pattern_key(A)
+        h = self._take(key, mtype)
+        try:
+            if h.key == key:
+                h.call(22, A)
+            else:
+                h.call(12, A)
+                h.key = key
+                self.analyses += 1
+        except BaseException:
+            h.free()
+            raise
+        h.n = n
+        h.matrix = A
+        h.factored = True
+        self.factorizations += 1
+        neg = int(h.iparm[22]) if mtype == -2 else None
+        solve = _HandleSolve(h)
+        factor = Factor(solve, n, neg)
+        weakref.finalize(factor, self._give_back, h)
+        return factor
+
+
+class _HandleSolve:
+    """Back-substitution with a factored handle (phase 33)."""
+
+    def __init__(self, handle: _Handle) -> None:
+        self.h = handle
+
+    def __call__(self, b: Array) -> Array:
+        rhs = np.asfortranarray(b, dtype=np.float64)
+        x = self.h.call(33, None, rhs)
+        assert x is not None
+        return np.ascontiguousarray(x)
