@@ -74,6 +74,7 @@ class Factor:
         self._neg = negative_eigenvalues
 
     def __call__(self, b: Array) -> Array:
+        """Solve ``A x = b`` for b (n,) or (n, k)."""
         b = np.asarray(b, dtype=np.float64)
         if b.shape[0] != self.n:
             raise ValueError(f"right-hand side has {b.shape[0]} rows, the matrix {self.n}")
@@ -81,6 +82,7 @@ class Factor:
 
     @property
     def negative_eigenvalues(self) -> int | None:
+        """Inertia: the number of negative eigenvalues, or None if unknown."""
         if callable(self._neg):
             self._neg = self._neg()
         return self._neg
@@ -203,7 +205,8 @@ class ScipySolver:
             probe = np.ones(n)
             x = lu.solve(probe)
             scale = float(abs(Ap).sum(axis=1).max()) * float(np.abs(x).max()) + 1.0
-            if not (np.all(np.isfinite(x)) and float(np.abs(Ap @ x - probe).max()) <= 1e-10 * scale):
+            backward = float(np.abs(Ap @ x - probe).max())
+            if not (np.all(np.isfinite(x)) and backward <= 1e-10 * scale):
                 lu = None
         symmetric = lu is not None
         if lu is None:
@@ -324,7 +327,7 @@ def get_linear_solver(spec: str | LinearSolver) -> LinearSolver:
 
 
 def factorize(solver: str | LinearSolver, matrix: sp.spmatrix) -> Solve:
-    """Factor the square sparse ``matrix`` with ``solver`` (name or object); returns ``solve(b)``."""
+    """Factor the square sparse ``matrix`` with ``solver`` (name or object); returns solve(b)."""
     return get_linear_solver(solver).factorize(matrix)
 
 

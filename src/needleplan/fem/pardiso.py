@@ -104,7 +104,9 @@ class _Handle:
         self.factored = False
         self.n = 0
 
-    def call(self, phase: int, matrix: sp.csr_matrix | None, b: Array | None = None) -> Array | None:
+    def call(
+        self, phase: int, matrix: sp.csr_matrix | None, b: Array | None = None
+    ) -> Array | None:
         lib = _load()
         i32 = ctypes.c_int32
         err = i32(0)
