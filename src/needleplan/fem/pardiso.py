@@ -56,6 +56,8 @@ def _load() -> Any:
                 lib.pardiso.restype = None
                 lib.pardisoinit.argtypes = [pt, i32, i32]
                 lib.pardisoinit.restype = None
+                lib.MKL_Set_Num_Threads_Local.argtypes = [ctypes.c_int]
+                lib.MKL_Set_Num_Threads_Local.restype = ctypes.c_int
                 _LIB = lib
             except (ImportError, OSError, AttributeError) as exc:
                 _LIB_ERROR = f"{type(exc).__name__}: {exc}"
@@ -103,6 +105,7 @@ class _Handle:
         self.matrix: sp.csr_matrix | None = None  # arrays Pardiso may read again in solves
         self.factored = False
         self.n = 0
+        self.threads = 0
 
     def call(
         self, phase: int, matrix: sp.csr_matrix | None, b: Array | None = None
@@ -121,6 +124,8 @@ class _Handle:
             n = A.shape[0]
         nrhs = 1
         x = None
+        # 0: MKL's global setting (threadpoolctl limits it); small systems run on one thread
+        previous = lib.MKL_Set_Num_Threads_Local(self.threads)
         if b is not None:
             nrhs = 1 if b.ndim == 1 else b.shape[1]
             x = np.zeros_like(b)
@@ -142,6 +147,7 @@ class _Handle:
             None if x is None else x.ctypes.data_as(ctypes.c_void_p),
             ctypes.byref(err),
         )
+        lib.MKL_Set_Num_Threads_Local(previous)
         if err.value != 0:
             text = _ERRORS.get(err.value, "unknown error")
             if err.value in (-4, -7):
@@ -161,6 +167,10 @@ class _Handle:
         )
         self.iparm[0] = 1  # use the values in iparm (the defaults just set) ...
         self.iparm[34] = 1  # ... with zero-based ia/ja
+        # Iterative refinement only when pivots were perturbed (pardisoinit asks for two steps
+        # always for symmetric indefinite matrices, which triples the cost of a solve; Newton
+        # iterates anyway).
+        self.iparm[7] = 0
         self.key = None
         self.factored = False
 
@@ -178,6 +188,31 @@ class _Handle:
         self.key = None
         self.factored = False
         self.matrix = None
+
+
+def _upper_triangle(A: sp.csr_matrix) -> sp.csr_matrix:
+    """The upper triangle of A (CSR, sorted indices), every diagonal entry stored (maybe 0)."""
+    n = A.shape[0]
+    rows = np.repeat(np.arange(n), np.diff(A.indptr))
+    keep = A.indices >= rows
+    counts = np.bincount(rows[keep], minlength=n)
+    U = sp.csr_matrix((A.data[keep], A.indices[keep], np.r_[0, np.cumsum(counts)]), shape=A.shape)
+    starts = U.indptr[:-1]
+    has_diag = (counts > 0) & (U.indices[np.minimum(starts, max(U.nnz - 1, 0))] == np.arange(n))
+    if np.all(has_diag):
+        return U
+    # Symmetric types need every diagonal entry stored, even a zero one.
+    missing = np.flatnonzero(~has_diag)
+    coo = U.tocoo()
+    U = sp.csr_matrix(
+        (
+            np.r_[coo.data, np.zeros(missing.size)],
+            (np.r_[coo.row, missing], np.r_[coo.col, missing]),
+        ),
+        shape=A.shape,
+    )
+    U.sort_indices()
+    return U
 
 
 def _is_symmetric(A: sp.csr_matrix, rng: np.random.Generator) -> bool:
@@ -200,13 +235,27 @@ class PardisoSolver:
     keep_idle : int
         Handles of dropped factorizations kept (factor freed, symbolic analysis kept) so that
         the next matrix with the same pattern skips the analysis.
+    threads : int or None
+        MKL threads for Pardiso. None: one thread below ``threaded_from_dofs`` unknowns (where
+        threads cost more than they save, and spin against the caller's numpy), MKL's global
+        setting above (which ``threadpoolctl.threadpool_limits`` lowers in parallel runs).
+    threaded_from_dofs : int
+        Size (unknowns) from which MKL's threads are used when ``threads`` is None.
 
     The object itself holds no MKL state when pickled: workers start with empty handles.
     """
 
-    def __init__(self, symmetric: bool = True, keep_idle: int = 2) -> None:
+    def __init__(
+        self,
+        symmetric: bool = True,
+        keep_idle: int = 2,
+        threads: int | None = None,
+        threaded_from_dofs: int = 30000,
+    ) -> None:
         self.symmetric = bool(symmetric)
         self.keep_idle = int(keep_idle)
+        self.threads = threads
+        self.threaded_from_dofs = int(threaded_from_dofs)
         self._idle: list[_Handle] = []
         self._lock = threading.Lock()
         self._rng = np.random.default_rng(12345)
@@ -214,10 +263,18 @@ class PardisoSolver:
         self.factorizations = 0
 
     def __repr__(self) -> str:
-        return f"PardisoSolver(symmetric={self.symmetric}, keep_idle={self.keep_idle})"
+        return (
+            f"PardisoSolver(symmetric={self.symmetric}, keep_idle={self.keep_idle}, "
+            f"threads={self.threads})"
+        )
 
     def __getstate__(self) -> dict[str, Any]:
-        return {"symmetric": self.symmetric, "keep_idle": self.keep_idle}
+        return {
+            "symmetric": self.symmetric,
+            "keep_idle": self.keep_idle,
+            "threads": self.threads,
+            "threaded_from_dofs": self.threaded_from_dofs,
+        }
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__init__(**state)  # type: ignore[misc]
@@ -266,6 +323,11 @@ class PardisoSolver:
             h.free()
 
     # ------------------------------------------------------------------ factorization
+    def _threads(self, n: int) -> int:
+        if self.threads is not None:
+            return max(1, int(self.threads))
+        return 1 if n < self.threaded_from_dofs else 0
+
     def prepare(self, matrix: sp.spmatrix) -> tuple[sp.csr_matrix, int]:
         """The matrix as Pardiso reads it (upper triangle for symmetric) and its type."""
         A = sp.csr_matrix(matrix, dtype=np.float64)
@@ -273,42 +335,23 @@ class PardisoSolver:
             raise ValueError(f"the matrix must be square, got shape {A.shape}")
         if not np.all(np.isfinite(A.data)):
             raise singular_error(" (non-finite entries)")
-        n = A.shape[0]
         mtype = -2 if self.symmetric and _is_symmetric(A, self._rng) else 11
-        if mtype == -2:
-            A = sp.triu(A, format="csr")
-            A.sum_duplicates()
-            A.sort_indices()
-            # Symmetric types need every diagonal entry stored, even a zero one.
-            starts = A.indptr[:-1]
-            has_diag = (np.diff(A.indptr) > 0) & (
-                A.indices[np.minimum(starts, max(A.nnz - 1, 0))] == np.arange(n)
-            )
-            if not np.all(has_diag):
-                missing = np.flatnonzero(~has_diag)
-                coo = A.tocoo()
-                A = sp.csr_matrix(
-                    (
-                        np.r_[coo.data, np.zeros(missing.size)],
-                        (np.r_[coo.row, missing], np.r_[coo.col, missing]),
-                    ),
-                    shape=(n, n),
-                )
-                A.sort_indices()
-        else:
+        if not A.has_sorted_indices:
             A = A.copy()
-            A.sum_duplicates()
             A.sort_indices()
-            if np.any(np.diff(A.indptr) == 0):
-                raise singular_error(" (an empty row)")
-        A.indptr = A.indptr.astype(np.int32)
-        A.indices = A.indices.astype(np.int32)
+        if mtype == -2:
+            A = _upper_triangle(A)
+        elif np.any(np.diff(A.indptr) == 0):
+            raise singular_error(" (an empty row)")
+        A.indptr = A.indptr.astype(np.int32, copy=False)
+        A.indices = A.indices.astype(np.int32, copy=False)
         return A, mtype
 
     def analyse(self, matrix: sp.spmatrix) -> None:
         """Do the symbolic analysis of ``matrix``'s pattern now (kept in an idle handle)."""
         A, mtype = self.prepare(matrix)
         h = self._take(pattern_key(A), mtype)
+        h.threads = self._threads(A.shape[0])
         if h.key is None:
             h.call(11, A)
             h.key = pattern_key(A)
@@ -322,6 +365,7 @@ class PardisoSolver:
         n = A.shape[0]
         key = pattern_key(A)
         h = self._take(key, mtype)
+        h.threads = self._threads(n)
         try:
             if h.key == key:
                 h.call(22, A)
@@ -340,6 +384,15 @@ class PardisoSolver:
         solve = _HandleSolve(h)
         factor = Factor(solve, n, neg)
         weakref.finalize(factor, self._give_back, h)
+        if h.iparm[13] > 0:
+            # Pivots were perturbed (by 1e-8 of the norm): fine on an indefinite matrix, but on
+            # a singular one the solution is garbage (a probe is not solved to 1e-6 relative:
+            # condition number beyond ~1e10).
+            full = sp.csr_matrix(matrix, dtype=np.float64)
+            probe = np.ones(n)
+            x = solve(probe)
+            if not (np.all(np.isfinite(x)) and np.abs(full @ x - probe).max() <= 1e-6):
+                raise singular_error(f" ({int(h.iparm[13])} perturbed pivots in Pardiso)")
         return factor
 
 

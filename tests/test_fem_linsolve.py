@@ -1,0 +1,202 @@
+"""Linear solvers as values: every solver against dense numpy, inertia, reuse, fallbacks."""
+
+import gc
+import pickle
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+import needleplan as npl
+from needleplan.errors import SolverError
+from needleplan.fem import linsolve
+from needleplan.fem import pardiso as pardiso_mod
+from needleplan.fem.linsolve import (
+    AutoSolver,
+    Factor,
+    LinearSolver,
+    ScipySolver,
+    available_linear_solvers,
+    factorize,
+    get_linear_solver,
+)
+from needleplan.fem.ordering import fill_reducing_permutation, have_metis
+from needleplan.fem.pardiso import PardisoSolver, pardiso_available
+from needleplan.mesh.phantom import box_with_ellipsoid
+
+needs_pardiso = pytest.mark.skipif(not pardiso_available(), reason="pypardiso not installed")
+needs_metis = pytest.mark.skipif(not have_metis(), reason="pymetis not installed")
+
+
+def laplacian_3d(k: int, shift: float = 0.0) -> sp.csr_matrix:
+    """7-point Laplacian of a k^3 grid (SPD), minus shift * I."""
+    d = sp.diags([-1.0, 2.0, -1.0], [-1, 0, 1], shape=(k, k))
+    eye = sp.eye(k)
+    L = sp.kron(sp.kron(d, eye), eye) + sp.kron(sp.kron(eye, d), eye)
+    L = L + sp.kron(eye, sp.kron(eye, d))
+    return (L - shift * sp.eye(k**3)).tocsr()
+
+
+def solvers():
+    out = [ScipySolver(o) for o in ("rcm", "mmd", "colamd")]
+    out.append(pytest.param(ScipySolver("metis"), marks=needs_metis))
+    out.append(pytest.param(PardisoSolver(), marks=needs_pardiso))
+    return out
+
+
+@pytest.mark.parametrize("solver", solvers(), ids=repr)
+def test_solvers_agree_with_dense_numpy(solver, rng):
+    for shift in (0.0, 3.1):  # positive definite, then indefinite (no eigenvalue is 3.1)
+        A = laplacian_3d(6, shift)
+        dense = A.toarray()
+        b = rng.standard_normal((A.shape[0], 2))
+        f = solver.factorize(A)
+        np.testing.assert_allclose(f(b), np.linalg.solve(dense, b), rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(f(b[:, 0]), np.linalg.solve(dense, b[:, 0]), atol=1e-9)
+        neg = f.negative_eigenvalues if isinstance(f, Factor) else None
+        if neg is not None:  # the inertia, where the factorization reports it, is exact
+            assert neg == int(np.sum(np.linalg.eigvalsh(dense) < 0))
+        if shift > 0 and isinstance(solver, PardisoSolver):
+            assert neg is not None and neg > 0
+
+
+def test_symmetric_superlu_reports_the_inertia():
+    A = laplacian_3d(5, 2.7)
+    f = ScipySolver("mmd").factorize(A)
+    assert f.negative_eigenvalues == int(np.sum(np.linalg.eigvalsh(A.toarray()) < 0)) > 0
+
+
+@pytest.mark.parametrize("solver", solvers(), ids=repr)
+def test_singular_matrix_raises_solver_error(solver):
+    A = laplacian_3d(3).tolil()
+    A[4, :] = 0.0
+    A[:, 4] = 0.0
+    A[4, 4] = 0.0
+    with pytest.raises(SolverError, match="singular"):
+        solver.factorize(A.tocsr())
+
+
+@pytest.mark.parametrize("method", ["rcm", pytest.param("metis", marks=needs_metis)])
+def test_orderings_are_permutations_that_reduce_fill(method):
+    import scipy.sparse.linalg as spla
+
+    mesh = box_with_ellipsoid(element_size_mm=20.0)
+    asm = npl.fem.Assembler(mesh.nodes, mesh.tets, npl.NeoHookean(lam=1.0, mu=0.1))
+    K = asm.force_and_tangent(np.zeros(mesh.nodes.size))[1] + sp.eye(mesh.nodes.size)
+    p = fill_reducing_permutation(K, method)
+    np.testing.assert_array_equal(np.sort(p), np.arange(K.shape[0]))
+    # against a random symmetric order (the mesh's own numbering is already banded)
+    q = np.random.default_rng(1).permutation(K.shape[0])
+    Kq = K[q][:, q].tocsc()
+    opts = {"permc_spec": "NATURAL", "diag_pivot_thresh": 0.0, "options": {"SymmetricMode": True}}
+    fill_random = spla.splu(Kq, **opts).L.nnz
+    pq = fill_reducing_permutation(Kq, method)
+    assert spla.splu(Kq[pq][:, pq].tocsc(), **opts).L.nnz < 0.7 * fill_random
+
+
+def test_scipy_ordering_is_computed_once_per_pattern(rng):
+    s = ScipySolver("rcm")
+    A = laplacian_3d(4)
+    b = rng.standard_normal(A.shape[0])
+    x1 = s.factorize(A)(b)
+    x2 = s.factorize(2.0 * A)(b)  # same pattern, other values: ordering reused, answer new
+    assert len(s._cache) == 1
+    np.testing.assert_allclose(x2, 0.5 * x1, rtol=1e-12)
+    s.factorize(laplacian_3d(3))
+    assert len(s._cache) == 2
+
+
+@needs_pardiso
+def test_pardiso_reuses_the_analysis_and_keeps_live_factors_apart(rng):
+    s = PardisoSolver(keep_idle=1)
+    A = laplacian_3d(5)
+    b = rng.standard_normal(A.shape[0])
+    f1 = s.factorize(A)
+    f2 = s.factorize(3.0 * A)  # f1 is alive: its own handle, its own analysis
+    assert s.analyses == 2
+    np.testing.assert_allclose(f1(b), 3.0 * f2(b), rtol=1e-10)
+    del f1
+    gc.collect()
+    f3 = s.factorize(2.0 * A)  # f1's handle is idle with the same pattern: no new analysis
+    assert s.analyses == 2
+    np.testing.assert_allclose(2.0 * f3(b), 3.0 * f2(b), rtol=1e-10)
+    del f2, f3
+    gc.collect()
+    # dropped factorizations free their numeric factors; at most keep_idle handles stay
+    assert len(s._idle) == 1 and not s._idle[0].factored
+    s.release()
+    assert not s._idle
+
+
+@needs_pardiso
+def test_pardiso_factors_unsymmetric_matrices_as_general(rng):
+    A = laplacian_3d(4) + sp.triu(laplacian_3d(4), 1) * 0.3
+    b = rng.standard_normal(A.shape[0])
+    f = PardisoSolver().factorize(A.tocsr())
+    assert f.negative_eigenvalues is None
+    np.testing.assert_allclose(A @ f(b), b, atol=1e-10)
+
+
+def test_solver_objects_pass_through_newton_and_pickle(rng):
+    mesh = box_with_ellipsoid(element_size_mm=20.0)
+    bottom = np.asarray(mesh.node_sets["bottom"])
+    top = np.flatnonzero(mesh.nodes[:, 2] >= mesh.nodes[:, 2].max() - 1e-9)
+    nodes = np.r_[bottom, top]
+    vals = np.zeros((nodes.size, 3))
+    vals[bottom.size :, 2] = -3.0
+    mat = npl.NeoHookean(lam=0.5, mu=0.05)
+    calls = []
+
+    class Counting:
+        def __init__(self):
+            self.inner = ScipySolver("rcm")
+
+        def factorize(self, matrix):
+            calls.append(matrix.shape[0])
+            return self.inner.factorize(matrix)
+
+    assert isinstance(Counting(), LinearSolver)
+    counting = npl.NewtonOptions(linear_solver=Counting())
+    a = npl.solve_static(mesh, mat, nodes, vals, options=counting)
+    b = npl.solve_static(
+        mesh, mat, nodes, vals, options=npl.NewtonOptions(linear_solver="scipy")
+    )
+    assert calls and a.iterations == len(calls)
+    np.testing.assert_allclose(a.displacement, b.displacement, atol=1e-9)
+    opt = pickle.loads(pickle.dumps(npl.NewtonOptions(linear_solver=ScipySolver("rcm"))))
+    assert isinstance(opt.linear_solver, ScipySolver) and opt.linear_solver.ordering == "rcm"
+    p = pickle.loads(pickle.dumps(PardisoSolver(keep_idle=3)))
+    assert p.keep_idle == 3 and not p._idle
+
+
+def test_registry_is_a_thin_layer_over_objects():
+    assert isinstance(get_linear_solver("scipy"), ScipySolver)
+    assert {"scipy", "auto"} <= set(available_linear_solvers())
+    assert ("pardiso" in available_linear_solvers()) == pardiso_available()
+    s = ScipySolver("colamd")
+    assert get_linear_solver(s) is s
+    with pytest.raises(ValueError, match="unknown linear solver"):
+        factorize("nope", sp.eye(3, format="csr"))
+    with pytest.raises(TypeError):
+        get_linear_solver(42)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="unknown ordering"):
+        ScipySolver("amd")
+
+
+def test_auto_is_pardiso_when_installed_else_scipy(monkeypatch):
+    expected = PardisoSolver if pardiso_available() else ScipySolver
+    assert isinstance(AutoSolver().chosen(), expected)
+    monkeypatch.setattr(pardiso_mod, "pardiso_available", lambda: False)
+    assert isinstance(AutoSolver().chosen(), ScipySolver)
+    x = AutoSolver().factorize(laplacian_3d(3))(np.ones(27))
+    np.testing.assert_allclose(laplacian_3d(3) @ x, np.ones(27), atol=1e-12)
+
+
+def test_missing_pypardiso_gives_a_clear_message(monkeypatch):
+    monkeypatch.setattr(pardiso_mod, "_LIB", None)
+    monkeypatch.setattr(pardiso_mod, "_LIB_ERROR", "ImportError: No module named 'pypardiso'")
+    assert not pardiso_available()
+    assert "pardiso" not in available_linear_solvers()
+    with pytest.raises(ImportError, match=r"needleplan\[fast\]"):
+        PardisoSolver().factorize(laplacian_3d(3))
+    assert linsolve.linear_solver_names() == sorted(linsolve._REGISTRY)
