@@ -47,7 +47,7 @@ def solvers():
 @pytest.mark.parametrize("solver", solvers(), ids=repr)
 def test_solvers_agree_with_dense_numpy(solver, rng):
     for shift in (0.0, 3.1):  # positive definite, then indefinite (no eigenvalue is 3.1)
-        A = laplacian_3d(6, shift)
+        A = laplacian_3d(5, shift)
         dense = A.toarray()
         b = rng.standard_normal((A.shape[0], 2))
         f = solver.factorize(A)
