@@ -16,7 +16,6 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from needleplan.errors import NeedleplanError
 from needleplan.output.staging import check_output_directory
@@ -75,6 +74,8 @@ def _load(scenario: Path | None, overrides: list[str] | None):
 def _progress(total_mm: float, step_mm: float, quiet: bool, label: str = "insertion"):
     if quiet:
         return None, None
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
     from needleplan.insertion import depth_schedule
 
     n_steps = len(depth_schedule(total_mm, step_mm))
@@ -317,6 +318,8 @@ def reproduce(
                 f"got {sets!r} / {baseline_sets!r}"
             ) from None
         n_tasks = len(build_tasks(sc, set_list, base_list, linear, max_evaluations))
+        from rich.progress import Progress, TextColumn
+
         prog = (
             None
             if quiet

@@ -44,6 +44,19 @@ from needleplan.scenario import Scenario
 Progress = Callable[[dict[str, Any]], None]
 
 
+def _init_worker(threads: int) -> None:
+    """Worker start: ``threads`` BLAS / solver threads per process, so workers share the cores.
+
+    Environment variables for the libraries loaded later (MKL when Pardiso is first used),
+    threadpoolctl for those already loaded (numpy's BLAS).
+    """
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = str(threads)
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=threads)
+
+
 def _worker(task: Task, q: Any) -> dict[str, Any]:
     return run_task(task, report=q.put if q is not None else None)
 
@@ -76,7 +89,10 @@ def run_tasks(
     ctx = mp.get_context("spawn")
     with ctx.Manager() as manager:
         q = manager.Queue()
-        with ProcessPoolExecutor(max_workers=n, mp_context=ctx) as pool:
+        threads = max(1, (os.cpu_count() or 1) // n)
+        with ProcessPoolExecutor(
+            max_workers=n, mp_context=ctx, initializer=_init_worker, initargs=(threads,)
+        ) as pool:
             futures = [pool.submit(partial(_worker, q=q), t) for t in tasks]
             while True:
                 done = all(f.done() for f in futures)
