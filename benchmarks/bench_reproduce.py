@@ -1,0 +1,91 @@
+"""Workload: ``needleplan reproduce`` with all its default tasks, 2 workers (goal <= 60 s).
+
+Runs the command in a fresh process for the baseline (pre-issue source tree first on
+``PYTHONPATH``) and the current tree, ``--repeats`` times each (default 1: it takes minutes).
+Peak memory is the largest process of the run (the parent or one worker).
+``python benchmarks/bench_reproduce.py [--repeats 1] [--no-baseline]`` ->
+results/bench_reproduce.{json,md}
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from _common import BASELINE_REV, child_env, export_revision, log, machine, write_results
+
+
+def run_once(src: Path | None, workers: int, threads: int) -> dict:
+    out = Path(tempfile.mkdtemp(prefix="bench-reproduce-")) / "out"
+    cmd = [sys.executable, "-m", "needleplan", "reproduce", "--out", str(out), "--quiet",
+           "--workers", str(workers)]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, env=child_env(src, threads), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    err = proc.stderr.read().decode() if proc.stderr else ""
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise RuntimeError(f"reproduce failed:\n{err[-2000:]}")
+    data = json.loads((out / "reproduce.json").read_text())
+    shutil.rmtree(out.parent, ignore_errors=True)
+    sims = sum(len(s["history"]) for s in data["sets"])
+    return {"wall_s": wall, "peak_rss_mib": usage.ru_maxrss / 1024.0,
+            "last_errors_mm": [s["last_error_mm"] for s in data["sets"]],
+            "linefit_simulations": sims}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--no-baseline", action="store_true")
+    args = parser.parse_args()
+    info = machine()
+    cases = [] if args.no_baseline else [("baseline", f"baseline ({BASELINE_REV})",
+                                          export_revision())]
+    cases.append(("current", "current", None))
+    rows = []
+    for key, label, src in cases:
+        # one BLAS / solver thread per process on both sides (the environment)
+        runs = [run_once(src, args.workers, threads=1) for _ in range(args.repeats)]
+        walls = [r["wall_s"] for r in runs]
+        rows.append({"key": key, "label": label, "runs": runs,
+                     "median_s": statistics.median(walls), "min_s": min(walls),
+                     "max_s": max(walls), "peak_rss_mib": max(r["peak_rss_mib"] for r in runs),
+                     "linefit_simulations": runs[0]["linefit_simulations"],
+                     "last_errors_mm": runs[0]["last_errors_mm"]})
+        log(f"{label}: median {rows[-1]['median_s']:.1f} s")
+    base = rows[0]
+    md = [
+        "# `needleplan reproduce`",
+        "",
+        f"{info['date_utc']}, revision {info['revision']}, {info['cpus']} CPUs (load "
+        f"{info['load_avg_1min']:.1f} at start), `--workers {args.workers}`; "
+        f"`python benchmarks/bench_reproduce.py --repeats {args.repeats}`",
+        "",
+        "| variant | median s | min s | max s | vs baseline | peak MiB (largest process) "
+        "| simulations (9 sets, paper's method) | last errors mm |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        errs = ", ".join(f"{e:.2f}" for e in r["last_errors_mm"])
+        md.append(
+            f"| {r['label']} | {r['median_s']:.1f} | {r['min_s']:.1f} | {r['max_s']:.1f} "
+            f"| {base['median_s'] / r['median_s']:.2f}x | {r['peak_rss_mib']:.0f} "
+            f"| {r['linefit_simulations']} | {errs} |"
+        )
+    write_results("bench_reproduce", {"machine": info, "rows": rows}, md)
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()
