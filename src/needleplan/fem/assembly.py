@@ -12,6 +12,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from needleplan.errors import MeshError
+from needleplan.fem.compiled import kernel_for
 from needleplan.fem.materials import Material, jacobian
 
 Array = NDArray[np.float64]
@@ -96,6 +97,8 @@ class Assembler:
     # ------------------------------------------------------------------ global quantities
     def internal_force(self, u: Array) -> Array:
         """Internal nodal forces (3n,) N; raises ElementInversionError where J <= 0."""
+        if (compiled := kernel_for(self)) is not None:  # numba, when installed
+            return compiled(u, False)[0]
         F = self.deformation_gradient(u)
         f, _ = self.material.element_kernels(F, self.G, self.lam, self.mu, want_tangent=False)
         fe = (f * self.V[:, None, None]).reshape(-1, 12)
@@ -103,6 +106,8 @@ class Assembler:
 
     def force_and_tangent(self, u: Array) -> tuple[Array, sp.csr_matrix]:
         """Internal forces (3n,) N and the consistent tangent (3n, 3n) N/mm in the fixed pattern."""
+        if (compiled := kernel_for(self)) is not None:  # numba, when installed
+            return compiled(u, True)  # type: ignore[return-value]
         F = self.deformation_gradient(u)
         f, K = self.material.element_kernels(F, self.G, self.lam, self.mu, want_tangent=True)
         assert K is not None
