@@ -200,3 +200,47 @@ def test_missing_pypardiso_gives_a_clear_message(monkeypatch):
     with pytest.raises(ImportError, match=r"needleplan\[fast\]"):
         PardisoSolver().factorize(laplacian_3d(3))
     assert linsolve.linear_solver_names() == sorted(linsolve._REGISTRY)
+
+
+@pytest.mark.parametrize(
+    "solver",
+    [ScipySolver("rcm"), "scipy", pytest.param("pardiso", marks=needs_pardiso), "dense"],
+    ids=str,
+)
+def test_free_block_through_the_pinned_whole_matrix(solver, rng):
+    from needleplan.fem.linsolve import factorize_free, pattern_key, pinned_matrix
+
+    if solver == "dense":
+        solver = linsolve.FunctionSolver(lambda m: np.linalg.inv(m.toarray()).__matmul__)
+    A = laplacian_3d(5, 2.2)
+    free = np.sort(rng.choice(A.shape[0], 90, replace=False))
+    block = A.toarray()[np.ix_(free, free)]
+    b = rng.standard_normal((free.size, 2))
+    f = factorize_free(solver, A, free)
+    np.testing.assert_allclose(f(b), np.linalg.solve(block, b), atol=1e-9)
+    neg = getattr(f, "negative_eigenvalues", None)
+    if neg is not None:
+        assert neg == int(np.sum(np.linalg.eigvalsh(block) < 0))
+    # the pinned matrix keeps the whole pattern whatever the free set, also when an entry
+    # cancels to zero and is dropped
+    other = np.sort(rng.choice(A.shape[0], 60, replace=False))
+    B = A.tolil()
+    B[0, 1] = B[1, 0] = 0.0
+    B = B.tocsr()
+    B.eliminate_zeros()
+    keys = {pattern_key(pinned_matrix(M, fr)) for M, fr in ((A, free), (A, other), (B, free))}
+    assert len(keys) == 1
+
+
+@needs_pardiso
+def test_dropped_free_block_factor_is_released_at_once():
+    from needleplan.fem.linsolve import factorize_free
+
+    s = PardisoSolver(keep_idle=1)
+    A = laplacian_3d(4)
+    f = factorize_free(s, A, np.arange(0, 64, 2))
+    assert not s._idle
+    del f  # no gc.collect(): no reference cycle keeps the MKL factor alive
+    assert len(s._idle) == 1 and not s._idle[0].factored
+    factorize_free(s, 2.0 * A, np.arange(1, 64, 2))  # other free set, same pattern
+    assert s.analyses == 1 and s.factorizations == 2

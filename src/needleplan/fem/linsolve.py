@@ -133,6 +133,8 @@ class ScipySolver:
     """
 
     orderings = ("auto", "metis", "rcm", "mmd", "colamd")
+    #: it caches an analysis per sparsity pattern (see :func:`factorize_free`)
+    pattern_reuse = True
 
     def __init__(self, ordering: str = "auto", cache_patterns: int = 64) -> None:
         if ordering not in self.orderings:
@@ -329,6 +331,115 @@ def get_linear_solver(spec: str | LinearSolver) -> LinearSolver:
 def factorize(solver: str | LinearSolver, matrix: sp.spmatrix) -> Solve:
     """Factor the square sparse ``matrix`` with ``solver`` (name or object); returns solve(b)."""
     return get_linear_solver(solver).factorize(matrix)
+
+
+_REFERENCE: OrderedDict[tuple[int, int], sp.csr_matrix] = OrderedDict()
+
+
+def _on_reference_pattern(A: sp.csr_matrix) -> sp.csr_matrix:
+    """A stored on the union of the patterns seen for its shape (explicit zeros added).
+
+    Sparse products drop entries that cancel to exactly zero, so the "same" tangent can come
+    with slightly different patterns; storing it on a fixed superset keeps one analysis valid.
+    """
+    A.sum_duplicates()  # also sorts the indices
+    ref = _REFERENCE.get(A.shape)
+    if ref is not None:
+        _REFERENCE.move_to_end(A.shape)
+        if np.array_equal(ref.indptr, A.indptr) and np.array_equal(ref.indices, A.indices):
+            return A
+        n = A.shape[1]
+        rows = np.repeat(np.arange(A.shape[0], dtype=np.int64), np.diff(A.indptr))
+        keys = rows * n + A.indices
+        ref_rows = np.repeat(np.arange(A.shape[0], dtype=np.int64), np.diff(ref.indptr))
+        ref_keys = ref_rows * n + ref.indices
+        pos = np.searchsorted(ref_keys, keys)
+        inside = pos < ref_keys.size
+        inside[inside] = ref_keys[pos[inside]] == keys[inside]
+        if not np.all(inside):  # grow the reference to the union
+            union = np.union1d(ref_keys, keys)
+            counts = np.bincount(union // n, minlength=A.shape[0])
+            ref = sp.csr_matrix(
+                (np.zeros(union.size), (union % n).astype(A.indices.dtype),
+                 np.r_[0, np.cumsum(counts)].astype(A.indptr.dtype)),
+                shape=A.shape,
+            )
+            _REFERENCE[A.shape] = ref
+            ref_keys = union
+            pos = np.searchsorted(ref_keys, keys)
+        data = np.zeros(ref.indices.size)
+        data[pos] = A.data
+        return sp.csr_matrix((data, ref.indices.copy(), ref.indptr.copy()), shape=A.shape)
+    _REFERENCE[A.shape] = sp.csr_matrix(
+        (np.zeros(A.nnz), A.indices.copy(), A.indptr.copy()), shape=A.shape
+    )
+    while len(_REFERENCE) > 4:
+        _REFERENCE.popitem(last=False)
+    return A
+
+
+def pinned_matrix(matrix: sp.spmatrix, free: NDArray[np.int64]) -> sp.csr_matrix | None:
+    """``matrix`` with the rows and columns outside ``free`` zeroed and a unit diagonal there.
+
+    The sparsity pattern (the stored entries) is the whole matrix's, whatever ``free`` is, so
+    an analysis of it serves every set of free dofs; the values of the free block are those of
+    ``matrix[free][:, free]``, and the pinned dofs decouple (their diagonal is the mean absolute
+    diagonal of the free block: positive, so the inertia is that of the free block). None when a
+    pinned dof has no stored diagonal entry.
+    """
+    A = _on_reference_pattern(sp.csr_matrix(matrix, dtype=np.float64, copy=True))
+    n = A.shape[0]
+    pinned = np.ones(n, dtype=bool)
+    pinned[free] = False
+    rows = np.repeat(np.arange(n), np.diff(A.indptr))
+    cols = A.indices
+    on_diag = rows == cols
+    diag_pinned = on_diag & pinned[rows]
+    if np.count_nonzero(diag_pinned) != np.count_nonzero(pinned):
+        return None
+    free_diag = np.abs(A.data[on_diag & ~pinned[rows]])
+    scale = float(free_diag.mean()) if free_diag.size else 1.0
+    A.data[pinned[rows] | pinned[cols]] = 0.0
+    A.data[diag_pinned] = scale if scale > 0 else 1.0
+    return A
+
+
+class _FreeBlockFactor(Factor):
+    """Solves with ``matrix[free][:, free]`` through a factor of the pinned whole matrix."""
+
+    def __init__(self, inner: Solve, n_all: int, free: NDArray[np.int64]) -> None:
+        self.inner = inner
+        self.free = free
+        self.n_all = n_all
+
+        def solve(b: Array) -> Array:  # no reference to self: freed as soon as dropped
+            full = np.zeros((n_all,) + b.shape[1:])
+            full[free] = b
+            return np.asarray(inner(full))[free]
+
+        neg = getattr(inner, "negative_eigenvalues", None) if isinstance(inner, Factor) else None
+        super().__init__(
+            solve, free.size, (lambda: inner.negative_eigenvalues) if neg is not None else None
+        )
+
+
+def factorize_free(
+    solver: str | LinearSolver, matrix: sp.spmatrix, free: NDArray[np.int64]
+) -> Solve:
+    """Factor the block ``matrix[free][:, free]`` (a tangent reduced to its free dofs).
+
+    Solvers that keep a per-pattern analysis (:class:`ScipySolver`, Pardiso) factor the pinned
+    whole matrix (:func:`pinned_matrix`) instead, whose pattern does not change when the free
+    set does, so one analysis serves a whole simulation; others get the extracted block.
+    """
+    s = get_linear_solver(solver)
+    free = np.asarray(free, dtype=np.int64)
+    if getattr(s, "pattern_reuse", False) and free.size < matrix.shape[0]:
+        A = pinned_matrix(matrix, free)
+        if A is not None:
+            return _FreeBlockFactor(s.factorize(A), matrix.shape[0], free)
+    M = sp.csr_matrix(matrix)
+    return s.factorize(M[free][:, free])
 
 
 def _register_builtins() -> None:

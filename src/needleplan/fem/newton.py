@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from needleplan.errors import ConvergenceError, ElementInversionError, SolverError
 from needleplan.fem.assembly import Assembler
 from needleplan.fem.constraints import NodalConstraints
-from needleplan.fem.linsolve import LinearSolver, factorize
+from needleplan.fem.linsolve import LinearSolver, factorize_free
 
 Array = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -150,7 +150,7 @@ class _Increment:
         K_loc = (self.T.T @ K @ self.T).tocsr() if self.T is not None else K
         K_f = K_loc[self.free]
         self.fact = None  # free the old factorization before computing the next
-        solve = factorize(self.opt.linear_solver, K_f[:, self.free]) if self.free.size else None
+        solve = factorize_free(self.opt.linear_solver, K_loc, self.free) if self.free.size else None
         self.fact = Factorization(self.key, solve, K_f[:, self.pd])
         self.factorizations += 1
         return K

@@ -245,6 +245,9 @@ class PardisoSolver:
     The object itself holds no MKL state when pickled: workers start with empty handles.
     """
 
+    #: it keeps the symbolic analysis of recent patterns (see ``linsolve.factorize_free``)
+    pattern_reuse = True
+
     def __init__(
         self,
         symmetric: bool = True,
