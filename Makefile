@@ -20,8 +20,12 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
-	$(BIN)/python benchmarks/bench_fem.py
-	$(BIN)/python benchmarks/bench_insertion.py
+	cd benchmarks && ../$(BIN)/python bench_cli_startup.py
+	cd benchmarks && ../$(BIN)/python bench_insertion_paper.py
+	cd benchmarks && ../$(BIN)/python bench_insertion_default.py
+	cd benchmarks && ../$(BIN)/python bench_insertion_5k.py
+	cd benchmarks && ../$(BIN)/python bench_reproduce.py
+	cd benchmarks && ../$(BIN)/python bench_scaling.py
 
 clean:
 	rm -rf $(VENV) demo-output .pytest_cache
