@@ -207,8 +207,10 @@ def test_missing_pypardiso_gives_a_clear_message(monkeypatch):
     [ScipySolver("rcm"), "scipy", pytest.param("pardiso", marks=needs_pardiso), "dense"],
     ids=str,
 )
-def test_free_block_through_the_pinned_whole_matrix(solver, rng):
+def test_free_block_through_the_pinned_whole_matrix(solver, rng, monkeypatch):
     from needleplan.fem.linsolve import factorize_free, pattern_key, pinned_matrix
+
+    monkeypatch.setattr(linsolve, "_EVER_FREE", type(linsolve._EVER_FREE)())
 
     if solver == "dense":
         solver = linsolve.FunctionSolver(lambda m: np.linalg.inv(m.toarray()).__matmul__)
@@ -233,14 +235,19 @@ def test_free_block_through_the_pinned_whole_matrix(solver, rng):
 
 
 @needs_pardiso
-def test_dropped_free_block_factor_is_released_at_once():
+def test_dropped_free_block_factor_is_released_at_once(monkeypatch, rng):
     from needleplan.fem.linsolve import factorize_free
 
+    monkeypatch.setattr(linsolve, "_EVER_FREE", type(linsolve._EVER_FREE)())
     s = PardisoSolver(keep_idle=1)
     A = laplacian_3d(4)
-    f = factorize_free(s, A, np.arange(0, 64, 2))
+    f = factorize_free(s, A, np.arange(3, 64))  # dofs 0-2 held, like a support
     assert not s._idle
     del f  # no gc.collect(): no reference cycle keeps the MKL factor alive
     assert len(s._idle) == 1 and not s._idle[0].factored
-    factorize_free(s, 2.0 * A, np.arange(1, 64, 2))  # other free set, same pattern
+    # another free set within the first (the needle holds more dofs): same pattern
+    free = np.arange(20, 64)
+    f = factorize_free(s, 2.0 * A, free)
     assert s.analyses == 1 and s.factorizations == 2
+    b = rng.standard_normal(free.size)
+    np.testing.assert_allclose(f(b), np.linalg.solve(2.0 * A.toarray()[20:, 20:], b), atol=1e-10)

@@ -428,18 +428,36 @@ def factorize_free(
 ) -> Solve:
     """Factor the block ``matrix[free][:, free]`` (a tangent reduced to its free dofs).
 
-    Solvers that keep a per-pattern analysis (:class:`ScipySolver`, Pardiso) factor the pinned
-    whole matrix (:func:`pinned_matrix`) instead, whose pattern does not change when the free
-    set does, so one analysis serves a whole simulation; others get the extracted block.
+    Solvers that keep a per-pattern analysis (:class:`ScipySolver`, Pardiso) factor instead the
+    block of every dof that has been free so far (per matrix size, in this process) with the
+    dofs not free this time pinned (:func:`pinned_matrix`): its pattern does not change when
+    the needle's constrained set does, so one analysis serves a whole simulation. Other solvers
+    get the extracted block.
     """
     s = get_linear_solver(solver)
     free = np.asarray(free, dtype=np.int64)
-    if getattr(s, "pattern_reuse", False) and free.size < matrix.shape[0]:
-        A = pinned_matrix(matrix, free)
-        if A is not None:
-            return _FreeBlockFactor(s.factorize(A), matrix.shape[0], free)
     M = sp.csr_matrix(matrix)
+    if getattr(s, "pattern_reuse", False) and free.size < M.shape[0]:
+        # Dofs never free so far (the supports) are left out altogether: pinning them would
+        # only add fill. The others stay in the pattern, pinned when not free this time.
+        n = M.shape[0]
+        ever = _EVER_FREE.get(n)
+        if ever is None or not np.all(ever[free]):
+            ever = np.zeros(n, dtype=bool) if ever is None else ever.copy()
+            ever[free] = True
+            _EVER_FREE[n] = ever
+            while len(_EVER_FREE) > 4:
+                _EVER_FREE.popitem(last=False)
+        keep = np.flatnonzero(ever)
+        sub = M[keep][:, keep] if keep.size < n else M
+        inner_free = np.searchsorted(keep, free)
+        A = pinned_matrix(sub, inner_free)
+        if A is not None:
+            return _FreeBlockFactor(s.factorize(A), keep.size, inner_free)
     return s.factorize(M[free][:, free])
+
+
+_EVER_FREE: OrderedDict[int, NDArray[np.bool_]] = OrderedDict()
 
 
 def _register_builtins() -> None:
