@@ -21,7 +21,6 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from needleplan.errors import NeedleplanError, OutputError, OverrideError
 from needleplan.output.staging import check_output_directory
@@ -160,6 +159,8 @@ def _inputs(sc, scenario: Path | None) -> list[Path]:
 def _progress(total_mm: float, step_mm: float, quiet: bool, label: str = "insertion"):
     if quiet:
         return None, None
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
     from needleplan.workload import step_count
 
     n_steps = int(step_count(total_mm, step_mm))
@@ -415,6 +416,8 @@ def reproduce(
         sc.check_work()
         stage = stack.enter_context(staged_directory(out_dir))
         n_tasks = len(build_tasks(sc, set_list, base_list, linear, max_evaluations))
+        from rich.progress import Progress, TextColumn
+
         prog = (
             None
             if quiet
