@@ -130,7 +130,12 @@ def test_mesh_command_writes_a_readable_mesh(tmp_path):
     from needleplan.mesh.io import read_mesh
 
     m = read_mesh(tmp_path / "m.vtu")
-    assert m.n_nodes == 653 and set(np.unique(m.regions)) == {0, 1}
+    # the default 10.4 mm phantom: 9 x 7 x 6 BCC cells = corners + centres + face centres
+    cells = (9, 7, 6)
+    corners = (cells[0] + 1) * (cells[1] + 1) * (cells[2] + 1)
+    faces = cells[0] * cells[1] + cells[1] * cells[2] + cells[0] * cells[2]
+    assert m.n_nodes == corners + cells[0] * cells[1] * cells[2] + 2 * faces
+    assert set(np.unique(m.regions)) == {0, 1}
 
 
 def test_simulate_a_mesh_read_from_a_file(tmp_path):

@@ -158,9 +158,7 @@ def test_solver_objects_pass_through_newton_and_pickle(rng):
     assert isinstance(Counting(), LinearSolver)
     counting = npl.NewtonOptions(linear_solver=Counting())
     a = npl.solve_static(mesh, mat, nodes, vals, options=counting)
-    b = npl.solve_static(
-        mesh, mat, nodes, vals, options=npl.NewtonOptions(linear_solver="scipy")
-    )
+    b = npl.solve_static(mesh, mat, nodes, vals, options=npl.NewtonOptions(linear_solver="scipy"))
     assert calls and a.iterations == len(calls)
     np.testing.assert_allclose(a.displacement, b.displacement, atol=1e-9)
     opt = pickle.loads(pickle.dumps(npl.NewtonOptions(linear_solver=ScipySolver("rcm"))))

@@ -62,7 +62,15 @@ __getattr__, __dir__ = lazy_exports(
         "TetMesh": "needleplan.mesh.tetmesh",
     },
     submodules=(
-        "api", "errors", "experiments", "fem", "insertion", "mesh", "needle", "output",
-        "planning", "scenario",
+        "api",
+        "errors",
+        "experiments",
+        "fem",
+        "insertion",
+        "mesh",
+        "needle",
+        "output",
+        "planning",
+        "scenario",
     ),
 )

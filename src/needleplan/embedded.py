@@ -107,6 +107,7 @@ class EmbeddedInsertion:
         self.centres = np.zeros((0, 3))  # reference centres of the stations, mm
         self.state = np.zeros(0, dtype=np.int64)
         self.anchor = np.zeros(0)  # needle coordinate of STUCK/TIP stations, mm
+        self.direction = np.zeros(0)  # +1 / -1: the needle's slip relative to a SLIP station
         self.born = 0  # number of shaft stations born (birth positions j * spacing, j >= 1)
         self.punctured = False
         self.puncture_depth: float | None = None
@@ -150,6 +151,7 @@ class EmbeddedInsertion:
         self.centres = np.concatenate([self.centres, reference_points])
         self.state = np.concatenate([self.state, np.full(len(anchors), state, dtype=np.int64)])
         self.anchor = np.concatenate([self.anchor, anchors])
+        self.direction = np.concatenate([self.direction, np.ones(len(anchors))])
 
     def check_path(self) -> None:
         """Refuse a needle whose straight path leaves the undeformed tissue before its depth."""
@@ -195,12 +197,19 @@ class EmbeddedInsertion:
             rhs = (goal[sel] - WX[sel]) @ P.T  # (s, 3)
             b += self.k_station * (Ws.T @ rhs).reshape(-1)
         if slip.any():
-            fr = self.law.kinetic_N_per_mm * shares[slip]
+            fr = self.law.kinetic_N_per_mm * shares[slip] * self.direction[slip]
             forces += self.W[np.flatnonzero(slip)].T @ (fr[:, None] * self.v[None, :])
         if self.punctured and self.cut_weights is not None and self.law.cutting_N > 0:
             forces += self.cut_weights.T @ (self.law.cutting_N * self.v[None, :])
         assert k == self.W.shape[0]
         return A.tocsr(), b, np.asarray(forces)
+
+    def shares(self, u: Array, depth: float) -> Array:
+        """Shares (k,) mm of the embedded length of the stations on the needle (0 off it)."""
+        out = np.zeros(self.state.size)
+        on = self.state != NodeState.FREE
+        out[on] = contact_lengths(self.axial(self.mean_positions(u))[on], depth)
+        return out
 
     def station_forces(self, u: Array, depth: float) -> Array:
         """Force (k, 3) N of the needle's springs on each station (zero for none)."""
@@ -210,13 +219,22 @@ class EmbeddedInsertion:
         gap = xbar - goal
         held3 = (self.state == NodeState.STUCK) | (self.state == NodeState.TIP)
         gap = np.where(held3[:, None], gap, gap @ self.Q.T)
+        gap[self.state == NodeState.FREE] = 0.0
         return -self.k_station * gap
 
     # ------------------------------------------------------------------ one step
     def step(self, depth: float, delta: float) -> StepRecord:
         """Advance the tip to ``depth`` (by ``delta``) mm and reach equilibrium and states."""
         st = self.settings
-        if self.punctured:
+        withdrawing = delta < 0
+        if withdrawing:
+            # the tip retracts: no cutting, and stations it passes leave the needle
+            self.cut_weights = None
+            gone = (self.state != NodeState.FREE) & (
+                self.axial(self.mean_positions(self.u)) >= depth
+            )
+            self.state[gone] = NodeState.FREE
+        elif self.punctured:
             # stations born where the tip cuts through in this step, located in the predicted
             # end-of-step configuration (the last step's motion extrapolated)
             j_end = int(np.floor(depth / self.spacing + 1e-9))
@@ -242,7 +260,7 @@ class EmbeddedInsertion:
         passes = 0
         reaction = np.zeros((self.n, 3))
         forces = np.zeros((self.n, 3))
-        shares_used = contact_lengths(self.axial(self.mean_positions(self.u)), depth)
+        shares_used = self.shares(self.u, depth)
         for passes in range(1, st.max_state_iterations + 1):  # noqa: B007
             A, b, forces = self.coupling(depth, shares_used)
             asm = AugmentedAssembler(self.asm, A, b)
@@ -261,13 +279,21 @@ class EmbeddedInsertion:
             self.u, reaction = eq.displacement.copy(), eq.reaction
             xbar = self.mean_positions(self.u)
             axial_now = self.axial(xbar)
-            shares = contact_lengths(axial_now, depth)
+            shares = self.shares(self.u, depth)
             rel_slip = delta - (axial_now - start_axial)
             spring = self.station_forces(self.u, depth)
             threshold = self.law.cutting_N if self.punctured else self.law.puncture_N
             inconsistent = abs(shares.sum() - shares_used.sum()) > 0.02 * max(shares.sum(), 1.0)
-            new = next_states(
-                self.state, spring @ self.v, shares, rel_slip, self.law, threshold, frozen=frozen
+            active = self.state != NodeState.FREE
+            new = self.state.copy()
+            new[active] = next_states(
+                self.state[active],
+                (spring @ self.v)[active],
+                shares[active],
+                (rel_slip * self.direction)[active],  # <= 0: the relative motion stopped
+                self.law,
+                threshold,
+                frozen=frozen[active],
             )
             changed = new != self.state
             # the friction loads use the shares at the start of each pass (they change by far
@@ -291,6 +317,10 @@ class EmbeddedInsertion:
                 )
             restick = changed & (new == NodeState.STUCK)
             self.anchor[restick] = axial_now[restick]
+            slips = changed & (new == NodeState.SLIP)
+            # a station slips the way the needle pulls it
+            pull = np.sign(spring @ self.v)
+            self.direction[slips] = np.where(pull[slips] != 0, pull[slips], 1.0)
             self.state = new
         if limit_hit:
             log.warning(
@@ -303,6 +333,8 @@ class EmbeddedInsertion:
         axial_end = self.axial(self.mean_positions(self.u))
         if self.punctured:
             tip_force = self.law.cutting_N if self.cut_weights is not None else 0.0
+            if withdrawing:
+                tip_force = 0.0
         else:
             tip_force = float(spring[self.state == NodeState.TIP].sum(axis=0) @ self.v)
         # whole force of the needle on the tissue: springs, friction and cutting loads
@@ -322,7 +354,9 @@ class EmbeddedInsertion:
             relocation_min_dihedral_deg=None,
             targets=self.targets.positions(self.X + self.u, self.tets),
             tip_force_N=float(tip_force),
-            embedded_length_mm=float(depth - axial_end.min()) if self.punctured else 0.0,
+            embedded_length_mm=float(depth - axial_end[self.state != NodeState.FREE].min())
+            if self.punctured and np.any(self.state != NodeState.FREE)
+            else 0.0,
         )
 
     def node_states(self) -> NDArray[np.int64]:

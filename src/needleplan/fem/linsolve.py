@@ -360,8 +360,11 @@ def _on_reference_pattern(A: sp.csr_matrix) -> sp.csr_matrix:
             union = np.union1d(ref_keys, keys)
             counts = np.bincount(union // n, minlength=A.shape[0])
             ref = sp.csr_matrix(
-                (np.zeros(union.size), (union % n).astype(A.indices.dtype),
-                 np.r_[0, np.cumsum(counts)].astype(A.indptr.dtype)),
+                (
+                    np.zeros(union.size),
+                    (union % n).astype(A.indices.dtype),
+                    np.r_[0, np.cumsum(counts)].astype(A.indptr.dtype),
+                ),
                 shape=A.shape,
             )
             _REFERENCE[A.shape] = ref

@@ -51,8 +51,24 @@ def _load() -> Any:
                 lib = pypardiso.PyPardisoSolver().libmkl
                 pt = ctypes.POINTER(ctypes.c_int64)
                 i32 = ctypes.POINTER(ctypes.c_int32)
-                lib.pardiso.argtypes = [pt, i32, i32, i32, i32, i32, ctypes.c_void_p, i32, i32,
-                                        i32, i32, i32, i32, ctypes.c_void_p, ctypes.c_void_p, i32]
+                lib.pardiso.argtypes = [
+                    pt,
+                    i32,
+                    i32,
+                    i32,
+                    i32,
+                    i32,
+                    ctypes.c_void_p,
+                    i32,
+                    i32,
+                    i32,
+                    i32,
+                    i32,
+                    i32,
+                    ctypes.c_void_p,
+                    ctypes.c_void_p,
+                    i32,
+                ]
                 lib.pardiso.restype = None
                 lib.pardisoinit.argtypes = [pt, i32, i32]
                 lib.pardisoinit.restype = None

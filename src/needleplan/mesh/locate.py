@@ -17,7 +17,6 @@ from needleplan.mesh.tetmesh import _format_indices
 __all__ = ["PointLocator", "PointOutsideMeshError", "barycentric_coordinates", "interpolate"]
 
 
-
 def _as_points(points: ArrayLike) -> NDArray[np.float64]:
     p = np.asarray(points, dtype=np.float64)
     if p.ndim == 1 and p.shape[0] == 3:
