@@ -519,3 +519,12 @@ def simulate_insertion(
         frames=frames,
         target_reference_drift_mm=np.linalg.norm(run.targets.reference - reference_initial, axis=1),
     )
+
+
+def __getattr__(name: str) -> Any:
+    """``simulate_withdrawal`` lives in :mod:`needleplan.withdrawal` (which imports this module)."""
+    if name == "simulate_withdrawal":
+        from needleplan.withdrawal import simulate_withdrawal
+
+        return simulate_withdrawal
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
