@@ -155,3 +155,9 @@ def test_nodal_volume_element_runs_and_is_softer(problem):
     drag_plain = (plain.targets_final - plain.targets_initial) @ v
     drag_soft = (soft.targets_final - soft.targets_initial) @ v
     assert np.all(drag_soft > drag_plain)
+
+
+def test_a_needle_on_the_mirror_plane_stays_on_it(problem):
+    """The phantom is mirror-symmetric about x = 45 and the needle runs in that plane."""
+    res = simulate_insertion(problem.tissue, problem.pose, problem.law, problem.targets, embedded())
+    np.testing.assert_allclose(res.targets_final[:, 0], 45.0, atol=1e-9)

@@ -334,7 +334,15 @@ def test_targets_are_numbered_from_one_in_errors():
 def test_quality_guard_rejection_is_worded_as_such():
     from needleplan.insertion import simulate_insertion
 
-    sc = load_scenario(None, ["simulation.min_dihedral_deg=59.9", "needle.depth_mm=5"])
+    sc = load_scenario(
+        None,
+        [
+            "simulation.min_dihedral_deg=59.9",
+            "needle.depth_mm=5",
+            'interaction.model="nodal"',  # the guard belongs to the paper's node relocation
+            "mesh.element_size_mm=13",
+        ],
+    )
     p = sc.build()
     with pytest.raises(InsertionError, match="mesh-quality guard min_dihedral_deg = 59.9"):
         simulate_insertion(p.tissue, p.pose, p.law, p.targets, p.settings)

@@ -103,9 +103,7 @@ class InsertionSettings:
 
     step_mm: float = 1.0
     newton: NewtonOptions = field(
-        default_factory=lambda: NewtonOptions(
-            rtol=1e-6, dtol=1e-5, max_iterations=60, reuse_factorization=True, reuse_max_ratio=0.6
-        )
+        default_factory=lambda: NewtonOptions(rtol=1e-6, dtol=1e-5, reuse_factorization=True)
     )
     max_state_iterations: int = 12
     pickup_radius: float = 0.75
