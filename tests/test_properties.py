@@ -29,6 +29,7 @@ FIELDS = [
     "mesh.element_size_mm",
     "mesh.size_mm",
     "mesh.prostate_semi_axes_mm",
+    "mesh.prostate_centre_mm",
     "mesh.snap_interface",
     "mesh.kind",
     "mesh.path",
@@ -68,6 +69,7 @@ VALUES = st.one_of(
     ),
     st.just("{a = 1}"),
     st.just("no toml at all [["),
+    st.sampled_from(["[1e300, 1e300, 1e300]", "[1e-300, 1e-300, 1e-300]", "[[1e300, 0, 0]]"]),
 )
 
 
@@ -79,7 +81,8 @@ GOOD = {
     "mesh.snap_interface": ["false"],
     "material.model": ["'linear'"],
     "material.regions.prostate.mu_MPa": ["0.05"],
-    "needle.insertion_point_mm": ["[45.0, 70.0, 30.0]", "[10.0, 70.0, 50.0]", "[45, 0, 30]"],
+    "needle.insertion_point_mm": ["[45.0, 70.0, 30.0]", "[10.0, 70.0, 50.0]", "[1e9, 70, 30]"],
+    "mesh.prostate_centre_mm": ["[1e9, 1e9, 1e9]", "[0.0, 0.0, 0.0]"],
     "needle.yaw_deg": ["30.0", "-80", "89"],
     "needle.pitch_deg": ["-30.0", "45"],
     "needle.depth_mm": ["10.0", "69.0", "71"],

@@ -27,7 +27,9 @@ from needleplan.needle.friction import StickSlipLaw
 from needleplan.needle.pose import Needle, NeedlePose, direction_from_angles
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-Vec3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
+#: Coordinates and lengths are bounded by 10^9 mm (1000 km): beyond, squares overflow.
+Coordinate = Annotated[float, Field(ge=-1e9, le=1e9, allow_inf_nan=False)]
+Vec3 = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 
@@ -59,8 +61,8 @@ class PhantomMesh(_Model):
     @field_validator("size_mm", "prostate_semi_axes_mm")
     @classmethod
     def _positive(cls, v: list[float]) -> list[float]:
-        if any(not (x > 0 and np.isfinite(x)) for x in v):
-            raise ValueError("all three values must be > 0 mm")
+        if any(not (x >= 1e-3 and np.isfinite(x)) for x in v):
+            raise ValueError("all three values must be at least 0.001 mm")
         return v
 
     def load(self, base_dir: Path | None = None) -> TetMesh:

@@ -206,7 +206,8 @@ class PointLocator:
         bary = np.zeros((n_p, 4))
         inside = np.zeros(n_p, dtype=bool)
         best = np.full(n_p, -np.inf)
-        todo = np.arange(n_p)
+        # points absurdly far away (or NaN) are outside; their distances would overflow
+        todo = np.flatnonzero(np.all(np.abs(p) < 1e150, axis=1))
         k = min(self.k, m)
         while todo.size:
             dist, cand = self._tree.query(p[todo], k=k)
