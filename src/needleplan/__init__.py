@@ -7,9 +7,16 @@ from needleplan.api import plan, simulate
 from needleplan.errors import (
     ConvergenceError,
     ElementInversionError,
+    InsertionError,
     MeshError,
+    MeshFileError,
+    NeedlePathError,
     NeedleplanError,
+    OutputError,
+    PointOutsideMeshError,
+    ScenarioError,
     SolverError,
+    WorkLimitError,
 )
 from needleplan.fem import (
     LinearElastic,
@@ -26,9 +33,16 @@ __version__ = "0.1.0"
 __all__ = [
     "ConvergenceError",
     "ElementInversionError",
+    "InsertionError",
     "MeshError",
+    "MeshFileError",
     "NeedleplanError",
+    "NeedlePathError",
+    "OutputError",
+    "PointOutsideMeshError",
+    "ScenarioError",
     "SolverError",
+    "WorkLimitError",
     "LinearElastic",
     "NeoHookean",
     "NewtonOptions",
