@@ -24,6 +24,7 @@ import numpy as np
 
 from needleplan.insertion import InsertionError, simulate_insertion
 from needleplan.needle.pose import NeedlePose
+from needleplan.needle.validity import check_needle_path
 from needleplan.planning.linefit import (
     FrontPlane,
     PlanIteration,
@@ -92,9 +93,10 @@ def _front(sc: Scenario) -> FrontPlane:
 def _simulator(sc: Scenario, targets: np.ndarray, model: str | None = None) -> Callable:
     if model is not None:
         sc = sc.model_copy(update={"material": sc.material.model_copy(update={"model": model})})
-    problem = sc.build()
+    problem = sc.build(check_pose=False)  # the scenario's pose is not used
 
     def simulate(pose: NeedlePose):
+        check_needle_path(problem.tissue.mesh, pose)  # a needle in air is infeasible
         return simulate_insertion(
             problem.tissue, pose, problem.law, targets, problem.settings
         ).targets_final
