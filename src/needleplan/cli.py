@@ -157,6 +157,16 @@ def _inputs(sc, scenario: Path | None) -> list[Path]:
     return files
 
 
+@contextmanager
+def _stopping(prog):
+    """Stop a progress display (started lazily) on leaving the block."""
+    try:
+        yield
+    finally:
+        if prog is not None:
+            prog.stop()
+
+
 def _progress(total_mm: float, step_mm: float, quiet: bool, label: str = "insertion"):
     if quiet:
         return None, None
@@ -175,6 +185,8 @@ def _progress(total_mm: float, step_mm: float, quiet: bool, label: str = "insert
     task = prog.add_task(label, total=total_mm, info="")
 
     def update(rec) -> None:
+        if count["step"] == 0:
+            prog.start()  # started by the first step: a refusal before it draws no bar
         count["step"] += 1
         prog.update(
             task,
@@ -209,7 +221,7 @@ def simulate(
         with staged_directory(out_dir, protect=_inputs(sc, scenario)) as stage:
             prog, update = _progress(sc.needle.depth_mm, sc.simulation.step_mm, quiet)
             t0 = time.perf_counter()
-            with prog or nullcontext():
+            with _stopping(prog):
                 result, problem = run_simulation(
                     sc, base_dir=base, keep_frames=sc.output.time_series, progress=update
                 )
