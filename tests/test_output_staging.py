@@ -8,6 +8,8 @@ import time
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from needleplan.cli import app
@@ -207,3 +209,57 @@ def test_user_values_are_not_parsed_as_markup(tmp_path):
     sc.write_text("[needle]\nyaw_deg = '[red]'\n")
     res = runner.invoke(app, ["validate", str(sc)])
     assert res.exit_code == 2 and "'[red]'" in res.output
+
+
+def test_swap_without_exchange_holds_signals_between_the_renames(tmp_path, monkeypatch):
+    import needleplan.output.staging as staging
+
+    out = our_output(tmp_path / "out", ["previous.json"])
+    monkeypatch.setattr(staging, "_exchange", lambda a, b: False)
+    real_replace = os.replace
+    calls = []
+
+    def replace(src, dst):
+        real_replace(src, dst)
+        calls.append(Path(dst).name)
+        if len(calls) == 1:  # the old folder is aside, the new one not yet in place
+            os.kill(os.getpid(), signal.SIGINT)
+            assert not out.exists()
+
+    monkeypatch.setattr(staging.os, "replace", replace)
+    with pytest.raises(KeyboardInterrupt), staged_directory(out) as stage:
+        (stage / "new.json").write_text("new run")
+    # the interrupt was held until both renames were done: --out is never missing
+    assert len(calls) == 2 and (out / "new.json").read_text() == "new run"
+    assert not (out / "previous.json").exists()
+
+
+FOLDER = st.dictionaries(
+    st.sampled_from(["a.tex", "b", MARKER_NAME, ".hidden", "result.json"]),
+    st.sampled_from(["file", "dir"]),
+    max_size=4,
+)
+
+
+@settings(max_examples=25, deadline=None, derandomize=True)
+@given(FOLDER)
+def test_folder_contents_are_replaced_only_if_empty_or_ours(contents):
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "out"
+        out.mkdir()
+        for name, kind in contents.items():
+            (out / name).mkdir() if kind == "dir" else (out / name).write_text(name)
+        before = tree(out)
+        ours = contents.get(MARKER_NAME) == "file"
+        try:
+            with staged_directory(out) as stage:
+                (stage / "new.json").write_text("{}")
+        except OutputError:
+            assert not ours and contents
+            assert tree(out) == before
+        else:
+            assert ours or not contents
+            assert sorted(p.name for p in out.iterdir()) == [MARKER_NAME, "new.json"]
+        assert sorted(p.name for p in Path(tmp).iterdir()) == ["out"]

@@ -6,9 +6,9 @@ writes carries a marker file (:data:`MARKER_NAME`); an existing folder is replac
 empty or carries the marker, anything else is refused before any computation starts.
 
 The swap is atomic where the system allows it (Linux ``renameat2(RENAME_EXCHANGE)``); elsewhere
-the two renames run with SIGINT and SIGTERM held back. Staging and backup folders carry the
-process id in their names: a later run removes those of processes that no longer exist (and puts
-a backup back if a run was killed between the two renames).
+the two renames run with SIGINT and SIGTERM held back (and handled right after). Staging and
+backup folders carry the process id in their names: a later run removes those of processes that
+no longer exist (and puts a backup back if a run was killed between the two renames).
 """
 
 from __future__ import annotations
@@ -197,17 +197,33 @@ def _exchange(a: Path, b: Path) -> bool:
 
 @contextmanager
 def _signals_held() -> Iterator[None]:
-    """Hold SIGINT and SIGTERM back (main thread, POSIX); they are delivered on exit."""
-    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not (
-        threading.main_thread()
-    ):
+    """Hold SIGINT and SIGTERM back during the block; one that arrived is handled after it.
+
+    The Python-level handlers are swapped for a recorder (a thread signal mask would not do:
+    the kernel delivers a process signal to any thread that does not block it, such as a BLAS
+    worker, and Python then runs the handler in the main thread all the same).
+    """
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    pending: list[int] = []
+
+    def hold(signum: int, frame: object) -> None:
+        pending.append(signum)
+
+    old = {s: signal.signal(s, hold) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        for s, handler in old.items():
+            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+        if pending:
+            s = pending[0]
+            handler = old[s]
+            if callable(handler):
+                handler(s, None)
+            elif handler != signal.SIG_IGN:
+                signal.raise_signal(s)
 
 
 class OutputStage:
