@@ -398,3 +398,26 @@ def test_one_error_hierarchy_with_old_import_paths():
     assert (E1, E2, E3) == (errors.InsertionError, errors.ScenarioError, PointOutsideMeshError)
     for cls in (E1, E2, E3, WorkLimitError, NeedlePathError, MeshFileError, errors.OutputError):
         assert issubclass(cls, NeedleplanError)
+
+
+@pytest.mark.slow
+def test_memory_estimate_bounds_a_measured_insertion():
+    import json
+    import subprocess
+    import sys
+
+    from needleplan.workload import estimate_memory_bytes
+
+    code = (
+        "import json, resource; import needleplan as npl;"
+        "from needleplan.scenario import load_scenario;"
+        "sc = load_scenario(None, ['mesh.element_size_mm=9', 'needle.depth_mm=6',"
+        " 'simulation.step_mm=2']);"
+        "r, p = npl.simulate(sc, keep_frames=True); m = p.tissue.mesh;"
+        "print(json.dumps([m.n_nodes, m.n_elements, len(r.steps),"
+        " resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024]))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    n, m, steps, peak = json.loads(out.stdout)
+    estimate = estimate_memory_bytes(n, m, steps, keep_frames=True)
+    assert peak <= estimate <= 3 * peak  # conservative, and not absurdly so
