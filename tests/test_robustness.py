@@ -421,3 +421,8 @@ def test_memory_estimate_bounds_a_measured_insertion():
     n, m, steps, peak = json.loads(out.stdout)
     estimate = estimate_memory_bytes(n, m, steps, keep_frames=True)
     assert peak <= estimate <= 3 * peak  # conservative, and not absurdly so
+
+
+@pytest.mark.parametrize("pts", ["[[45, 35, 30]]", "[[45, 35, 30], [45, 35, 30]]"])
+def test_optimizer_needs_two_distinct_targets(tmp_path, pts):
+    refused(tmp_path, ["optimize", "--set", f"targets.points_mm={pts}"], "targets.points_mm", "two")

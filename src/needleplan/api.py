@@ -5,6 +5,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
+from needleplan.errors import ScenarioError
 from needleplan.insertion import InsertionResult, StepRecord, simulate_insertion
 from needleplan.needle.pose import NeedlePose
 from needleplan.needle.validity import check_needle_path
@@ -58,11 +61,19 @@ def plan(
 ) -> tuple[PlanResult, Problem]:
     """Optimize insertion point, heading and depth for the scenario's targets (paper, sec. IV).
 
-    The scenario's needle pose is ignored: the optimizer starts on the undeformed target line.
+    The scenario's needle pose is ignored: the optimizer starts on the undeformed target line,
+    so at least two distinct targets are needed (else :class:`ScenarioError`).
     Every pose it proposes is checked like a scenario's (:func:`check_needle_path`): a pose
     whose needle would leave the tissue raises :class:`~needleplan.errors.NeedlePathError`.
     """
     sc = scenario or Scenario.default()
+    distinct = np.unique(np.asarray(sc.targets.points_mm, dtype=np.float64), axis=0)
+    if distinct.shape[0] < 2:
+        raise ScenarioError(
+            f"targets.points_mm: the optimizer fits a line through the targets and needs at "
+            f"least two distinct ones, got {len(sc.targets.points_mm)} target(s) at "
+            f"{distinct.shape[0]} point(s)"
+        )
     problem = sc.build(Path(base_dir) if base_dir else None, check_pose=False)
     mesh = problem.tissue.mesh
 
