@@ -426,3 +426,17 @@ def test_memory_estimate_bounds_a_measured_insertion():
 @pytest.mark.parametrize("pts", ["[[45, 35, 30]]", "[[45, 35, 30], [45, 35, 30]]"])
 def test_optimizer_needs_two_distinct_targets(tmp_path, pts):
     refused(tmp_path, ["optimize", "--set", f"targets.points_mm={pts}"], "targets.points_mm", "two")
+
+
+def test_mesh_and_schema_outputs_below_a_file_are_messages(tmp_path):
+    (tmp_path / "f").write_text("user data")
+    for args in (
+        ["mesh", str(tmp_path / "f" / "m.vtu")],
+        ["schema", "-o", str(tmp_path / "f" / "s.json")],
+    ):
+        res = runner.invoke(app, args)
+        msg = " ".join(res.output.split())
+        assert res.exit_code == 2 and "is a file, not a folder" in msg, msg
+        assert "default scenario" not in msg and ".tmp" not in msg
+    assert (tmp_path / "f").read_text() == "user data"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]

@@ -23,7 +23,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-from needleplan.errors import NeedleplanError, OutputError, OverrideError
+from needleplan.errors import MeshError, NeedleplanError, OutputError, OverrideError
 from needleplan.output.staging import check_output_directory
 
 app = typer.Typer(
@@ -85,6 +85,18 @@ QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress displ
 def _f(x: float, digits: int = 2) -> str:
     """Fixed-point text without a negative zero."""
     return f"{round(float(x), digits) + 0.0:.{digits}f}"
+
+
+def _why(path: Path, exc: Exception) -> str:
+    """Why a file could not be written: a file in the way, or the system's reason."""
+    for parent in Path(path).absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                return f"{parent} is a file, not a folder"
+            break
+    if isinstance(exc, OSError) and exc.strerror:
+        return exc.strerror
+    return str(exc)
 
 
 def _error(text: str, code: int) -> typer.Exit:
@@ -521,8 +533,8 @@ def schema(
     except (OSError, NeedleplanError) as exc:
         if _options["debug"]:
             raise
-        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
-        raise _error(f"--output {output}: cannot write the schema ({reason})", 2) from None
+        why = _why(output, exc)
+        raise _error(f"--output {output}: cannot write the schema ({why})", 2) from None
     out.print(f"Wrote {output}")
 
 
@@ -546,7 +558,15 @@ def mesh(
         sc.check_work(base_dir=base, solve=False)
         m = sc.mesh.load(base)
         sc.check_work(m, solve=False)
-        write_mesh(output, m)
+        try:
+            write_mesh(output, m)
+        except (OSError, MeshError) as exc:
+            if _options["debug"]:
+                raise
+            why = _why(output, exc)
+            if why == str(exc) and isinstance(exc, MeshError):
+                raise _error(str(exc), 2) from None  # the writer's message names the file
+            raise _error(f"{output}: cannot write the mesh ({why})", 2) from None
     out.print(QualityReport.from_mesh(m).summary())
     out.print(f"Wrote {output}")
 
