@@ -7,6 +7,7 @@ from needleplan.api import plan, simulate
 from needleplan.errors import (
     ConvergenceError,
     ElementInversionError,
+    InputError,
     InsertionError,
     MeshError,
     MeshFileError,
@@ -33,6 +34,7 @@ __version__ = "0.1.0"
 __all__ = [
     "ConvergenceError",
     "ElementInversionError",
+    "InputError",
     "InsertionError",
     "MeshError",
     "MeshFileError",

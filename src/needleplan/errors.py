@@ -8,6 +8,8 @@ and exits with status 2. Library messages never name command-line flags: the CLI
 ::
 
     NeedleplanError
+    |-- InputError (ValueError)             invalid arguments to a library function (shapes,
+    |                                       ranges), or geometry a method cannot handle
     |-- ScenarioError (ValueError)          invalid scenario file, field or override
     |   |-- OverrideError                   a malformed ``dotted.field=value`` override
     |   `-- WorkLimitError                  the scenario implies more work than the limits allow
@@ -32,6 +34,10 @@ import numpy as np
 
 class NeedleplanError(Exception):
     """Base class of all needleplan errors."""
+
+
+class InputError(NeedleplanError, ValueError):
+    """Invalid arguments to a library function, or a geometry the method cannot handle."""
 
 
 class ScenarioError(NeedleplanError, ValueError):

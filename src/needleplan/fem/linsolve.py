@@ -16,7 +16,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
-from needleplan.errors import SolverError
+from needleplan.errors import InputError, SolverError
 
 Solve = Callable[[NDArray[np.float64]], NDArray[np.float64]]
 Factory = Callable[[sp.csr_matrix], Solve]
@@ -47,7 +47,7 @@ def factorize(name: str, matrix: sp.spmatrix) -> Solve:
     try:
         factory = _REGISTRY[name]
     except KeyError:
-        raise ValueError(
+        raise InputError(
             f"unknown linear solver {name!r}; available: {sorted(_REGISTRY)}"
         ) from None
     return factory(matrix)

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from needleplan.errors import MeshError, as_index_array
+from needleplan.errors import InputError, MeshError, as_index_array
 from needleplan.fem.assembly import Assembler
 from needleplan.fem.constraints import NodalConstraints
 from needleplan.fem.materials import Material
@@ -73,7 +73,7 @@ def solve_static(
     nodes = as_index_array(dirichlet_nodes, "dirichlet_nodes").reshape(-1)
     values = np.asarray(dirichlet_values, dtype=np.float64)
     if values.shape != (nodes.size, 3):
-        raise ValueError(
+        raise InputError(
             f"dirichlet_values must have shape ({nodes.size}, 3) to match dirichlet_nodes, "
             f"got {values.shape}"
         )
@@ -83,7 +83,7 @@ def solve_static(
     if forces is not None:
         f = np.asarray(forces, dtype=np.float64)
         if f.shape != (mesh.n_nodes, 3):
-            raise ValueError(f"forces must have shape ({mesh.n_nodes}, 3), got {f.shape}")
+            raise InputError(f"forces must have shape ({mesh.n_nodes}, 3), got {f.shape}")
     cons = NodalConstraints.fixed(nodes, values)
     if constraints is not None:
         cons = NodalConstraints.concatenate([cons, constraints])

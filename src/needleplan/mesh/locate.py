@@ -11,11 +11,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from needleplan.errors import PointOutsideMeshError
+from needleplan.errors import InputError, PointOutsideMeshError
 from needleplan.mesh.tetmesh import _format_indices
 
 __all__ = ["PointLocator", "PointOutsideMeshError", "barycentric_coordinates", "interpolate"]
-
 
 
 def _as_points(points: ArrayLike) -> NDArray[np.float64]:
@@ -23,7 +22,7 @@ def _as_points(points: ArrayLike) -> NDArray[np.float64]:
     if p.ndim == 1 and p.shape[0] == 3:
         p = p[None, :]
     if p.ndim != 2 or p.shape[1] != 3:
-        raise ValueError(f"points must have shape (p, 3), got {p.shape}")
+        raise InputError(f"points must have shape (p, 3), got {p.shape}")
     return p
 
 
@@ -44,7 +43,7 @@ def _inverse_edge_matrices(
     try:
         return np.linalg.inv(d)
     except np.linalg.LinAlgError as exc:
-        raise ValueError("a tet is degenerate (singular edge matrix)") from exc
+        raise InputError("a tet is degenerate (singular edge matrix)") from exc
 
 
 def barycentric_coordinates(
@@ -80,10 +79,10 @@ def barycentric_coordinates(
     el = np.asarray(elements, dtype=np.int64).reshape(-1)
     p = _as_points(points)
     if el.shape[0] != p.shape[0]:
-        raise ValueError(f"got {el.shape[0]} elements for {p.shape[0]} points")
+        raise InputError(f"got {el.shape[0]} elements for {p.shape[0]} points")
     bad = np.flatnonzero((el < 0) | (el >= tets_a.shape[0]))
     if bad.size:
-        raise ValueError(
+        raise InputError(
             f"element indices outside 0..{tets_a.shape[0] - 1} for points {_format_indices(bad)}"
         )
     t = tets_a[el]
@@ -118,10 +117,10 @@ def interpolate(
     el = np.asarray(elements, dtype=np.int64).reshape(-1)
     b = np.asarray(bary, dtype=np.float64).reshape(-1, 4)
     if b.shape[0] != el.shape[0]:
-        raise ValueError(f"got {b.shape[0]} barycentric rows for {el.shape[0]} elements")
+        raise InputError(f"got {b.shape[0]} barycentric rows for {el.shape[0]} elements")
     inside = el >= 0
     if np.any(el >= tets_a.shape[0]):
-        raise ValueError(f"element indices must be below {tets_a.shape[0]} (or -1)")
+        raise InputError(f"element indices must be below {tets_a.shape[0]} (or -1)")
     flat = v.reshape(v.shape[0], -1)
     out = np.full((el.shape[0], flat.shape[1]), np.nan)
     t = tets_a[el[inside]]
@@ -159,9 +158,9 @@ class PointLocator:
             nodes_a = np.asarray(mesh, dtype=np.float64)
             tets_a = np.asarray(tets, dtype=np.int64)
         if nodes_a.ndim != 2 or nodes_a.shape[1] != 3:
-            raise ValueError(f"nodes must have shape (n, 3), got {nodes_a.shape}")
+            raise InputError(f"nodes must have shape (n, 3), got {nodes_a.shape}")
         if tets_a.ndim != 2 or tets_a.shape[1] != 4 or tets_a.shape[0] == 0:
-            raise ValueError(f"tets must have shape (m, 4) with m > 0, got {tets_a.shape}")
+            raise InputError(f"tets must have shape (m, 4) with m > 0, got {tets_a.shape}")
         self.nodes = nodes_a
         self.tets = tets_a
         self.k = max(1, int(k))

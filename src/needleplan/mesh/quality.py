@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from needleplan.errors import InputError
 from needleplan.mesh.tetmesh import TET_FACES, signed_volumes
 
 if TYPE_CHECKING:
@@ -31,9 +32,9 @@ def _as_arrays(nodes: ArrayLike, tets: ArrayLike) -> tuple[NDArray[np.float64], 
     nodes_a = np.asarray(nodes, dtype=np.float64)
     tets_a = np.asarray(tets, dtype=np.int64)
     if nodes_a.ndim != 2 or nodes_a.shape[1] != 3:
-        raise ValueError(f"nodes must have shape (n, 3), got {nodes_a.shape}")
+        raise InputError(f"nodes must have shape (n, 3), got {nodes_a.shape}")
     if tets_a.ndim != 2 or tets_a.shape[1] != 4:
-        raise ValueError(f"tets must have shape (m, 4), got {tets_a.shape}")
+        raise InputError(f"tets must have shape (m, 4), got {tets_a.shape}")
     return nodes_a, tets_a
 
 

@@ -22,6 +22,8 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import NDArray
 
+from needleplan.errors import InputError
+
 Array = NDArray[np.float64]
 
 
@@ -55,9 +57,9 @@ class StickSlipLaw:
         for name in ("static_N_per_mm", "kinetic_N_per_mm", "puncture_N", "cutting_N"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+                raise InputError(f"{name} must be a finite number >= 0, got {value!r}")
         if self.kinetic_N_per_mm > self.static_N_per_mm:
-            raise ValueError(
+            raise InputError(
                 f"kinetic_N_per_mm ({self.kinetic_N_per_mm}) must not exceed "
                 f"static_N_per_mm ({self.static_N_per_mm})"
             )

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from needleplan.errors import InputError
+
 Array = NDArray[np.float64]
 
 
@@ -29,7 +31,7 @@ def angles_from_direction(direction: ArrayLike) -> tuple[float, float]:
     v = np.asarray(direction, dtype=np.float64)
     norm = np.linalg.norm(v)
     if not np.isfinite(norm) or norm == 0:
-        raise ValueError(f"needle direction must be a non-zero finite vector, got {v.tolist()}")
+        raise InputError(f"needle direction must be a non-zero finite vector, got {v.tolist()}")
     v = v / norm
     pitch = np.arcsin(np.clip(v[2], -1.0, 1.0))
     yaw = np.arctan2(v[0], -v[1])
@@ -77,11 +79,11 @@ class NeedlePose:
         p = np.array(self.insertion_point, dtype=np.float64).reshape(-1)
         v = np.array(self.direction, dtype=np.float64).reshape(-1)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
-            raise ValueError(f"insertion_point must be 3 finite numbers (mm), got {p.tolist()}")
+            raise InputError(f"insertion_point must be 3 finite numbers (mm), got {p.tolist()}")
         if v.shape != (3,) or not np.all(np.isfinite(v)) or np.linalg.norm(v) == 0:
-            raise ValueError(f"direction must be a non-zero 3-vector, got {v.tolist()}")
+            raise InputError(f"direction must be a non-zero 3-vector, got {v.tolist()}")
         if not (np.isfinite(self.depth_mm) and self.depth_mm > 0):
-            raise ValueError(f"depth_mm must be > 0, got {self.depth_mm!r}")
+            raise InputError(f"depth_mm must be > 0, got {self.depth_mm!r}")
         p.setflags(write=False)
         v = v / np.linalg.norm(v)
         v.setflags(write=False)

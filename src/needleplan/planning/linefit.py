@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from needleplan.errors import InputError
 from needleplan.needle.pose import (
     NeedlePose,
     angles_from_direction,
@@ -61,7 +62,7 @@ class FrontPlane:
     def __post_init__(self) -> None:
         n = np.asarray(self.normal, dtype=np.float64)
         if not np.linalg.norm(n) > 0:
-            raise ValueError("front plane normal must be non-zero")
+            raise InputError("front plane normal must be non-zero")
         object.__setattr__(self, "normal", n / np.linalg.norm(n))
         object.__setattr__(self, "point", np.asarray(self.point, dtype=np.float64))
 
@@ -95,7 +96,7 @@ def fit_line(points: ArrayLike, into: ArrayLike | None = None) -> tuple[Array, A
     centroid = x.mean(axis=0)
     A = x - centroid
     if x.shape[0] < 2 or not np.linalg.norm(A) > 0:
-        raise ValueError("a line needs at least two distinct points")
+        raise InputError("a line needs at least two distinct points")
     _, _, vt = np.linalg.svd(A, full_matrices=False)
     v = vt[0]
     if into is not None and float(v @ np.asarray(into, dtype=np.float64)) < 0:
@@ -109,7 +110,7 @@ def intersect_plane(point: ArrayLike, direction: ArrayLike, plane: FrontPlane) -
     v = np.asarray(direction, dtype=np.float64)
     denom = float(v @ plane.normal)
     if abs(denom) < 1e-9:
-        raise ValueError("the line is parallel to the front surface: no insertion point")
+        raise InputError("the line is parallel to the front surface: no insertion point")
     t = float((plane.point - p) @ plane.normal) / denom
     return p + t * v
 
@@ -131,7 +132,7 @@ def pose_from_line(point: Array, direction: Array, targets: Array, plane: FrontP
     distal = targets[int(np.argmax(along))]
     depth = depth_to_distal(entry, direction, distal)
     if not depth > 0:
-        raise ValueError(f"the fitted line reaches the targets at depth {depth:.2f} mm <= 0")
+        raise InputError(f"the fitted line reaches the targets at depth {depth:.2f} mm <= 0")
     return NeedlePose(entry, direction, depth)
 
 
@@ -314,7 +315,7 @@ def optimize_insertion(
     """
     t0 = np.asarray(targets, dtype=np.float64).reshape(-1, 3)
     if t0.shape[0] < 2:
-        raise ValueError("the optimizer needs at least two targets to fit a line")
+        raise InputError("the optimizer needs at least two targets to fit a line")
     pose = start or initial_pose(t0, plane)
     history: list[PlanIteration] = []
     converged = False
