@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -129,8 +130,6 @@ def _user_errors(source: Path | None = None, out_dir: str | None = None):
         name = str(source) if source is not None else "default scenario"
         if isinstance(exc, OutputError):
             if out_dir is not None:
-                import os
-
                 text = text.removeprefix(f"{os.path.abspath(out_dir or '.')}: ")
                 text = f"--out {out_dir!r}: {text}"
         elif isinstance(exc, OverrideError):
