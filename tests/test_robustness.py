@@ -408,14 +408,18 @@ def test_memory_estimate_bounds_a_measured_insertion():
 
     from needleplan.workload import estimate_memory_bytes
 
+    if not os.path.exists("/proc/self/status"):
+        pytest.skip("needs /proc/self/status (VmHWM)")
+    # VmHWM: peak resident memory of this process image (ru_maxrss would include the forked
+    # pytest process's before exec)
     code = (
-        "import json, resource; import needleplan as npl;"
+        "import json, re; import needleplan as npl;"
         "from needleplan.scenario import load_scenario;"
         "sc = load_scenario(None, ['mesh.element_size_mm=9', 'needle.depth_mm=6',"
         " 'simulation.step_mm=2']);"
         "r, p = npl.simulate(sc, keep_frames=True); m = p.tissue.mesh;"
         "print(json.dumps([m.n_nodes, m.n_elements, len(r.steps),"
-        " resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024]))"
+        " 1024 * int(re.search(r'VmHWM:\\s*(\\d+)', open('/proc/self/status').read())[1])]))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     n, m, steps, peak = json.loads(out.stdout)
