@@ -406,3 +406,49 @@ def test_one_error_hierarchy_with_old_import_paths():
     assert (E1, E2, E3) == (errors.InsertionError, errors.ScenarioError, PointOutsideMeshError)
     for cls in (E1, E2, E3, WorkLimitError, NeedlePathError, MeshFileError, errors.OutputError):
         assert issubclass(cls, NeedleplanError)
+
+
+@pytest.mark.slow
+def test_memory_estimate_bounds_a_measured_insertion():
+    import json
+    import subprocess
+    import sys
+
+    from needleplan.workload import estimate_memory_bytes
+
+    if not os.path.exists("/proc/self/status"):
+        pytest.skip("needs /proc/self/status (VmHWM)")
+    # VmHWM: peak resident memory of this process image (ru_maxrss would include the forked
+    # pytest process's before exec)
+    code = (
+        "import json, re; import needleplan as npl;"
+        "from needleplan.scenario import load_scenario;"
+        "sc = load_scenario(None, ['mesh.element_size_mm=9', 'needle.depth_mm=6',"
+        " 'simulation.step_mm=2']);"
+        "r, p = npl.simulate(sc, keep_frames=True); m = p.tissue.mesh;"
+        "print(json.dumps([m.n_nodes, m.n_elements, len(r.steps),"
+        " 1024 * int(re.search(r'VmHWM:\\s*(\\d+)', open('/proc/self/status').read())[1])]))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    n, m, steps, peak = json.loads(out.stdout)
+    estimate = estimate_memory_bytes(n, m, steps, keep_frames=True)
+    assert peak <= estimate <= 3 * peak  # conservative, and not absurdly so
+
+
+@pytest.mark.parametrize("pts", ["[[45, 35, 30]]", "[[45, 35, 30], [45, 35, 30]]"])
+def test_optimizer_needs_two_distinct_targets(tmp_path, pts):
+    refused(tmp_path, ["optimize", "--set", f"targets.points_mm={pts}"], "targets.points_mm", "two")
+
+
+def test_mesh_and_schema_outputs_below_a_file_are_messages(tmp_path):
+    (tmp_path / "f").write_text("user data")
+    for args in (
+        ["mesh", str(tmp_path / "f" / "m.vtu")],
+        ["schema", "-o", str(tmp_path / "f" / "s.json")],
+    ):
+        res = runner.invoke(app, args)
+        msg = " ".join(res.output.split())
+        assert res.exit_code == 2 and "is a file, not a folder" in msg, msg
+        assert "default scenario" not in msg and ".tmp" not in msg
+    assert (tmp_path / "f").read_text() == "user data"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]

@@ -11,9 +11,17 @@ from needleplan._lazy import lazy_exports
 from needleplan.errors import (
     ConvergenceError,
     ElementInversionError,
+    InputError,
+    InsertionError,
     MeshError,
+    MeshFileError,
+    NeedlePathError,
     NeedleplanError,
+    OutputError,
+    PointOutsideMeshError,
+    ScenarioError,
     SolverError,
+    WorkLimitError,
 )
 
 if TYPE_CHECKING:
@@ -33,9 +41,17 @@ __version__ = "0.1.0"
 __all__ = [
     "ConvergenceError",
     "ElementInversionError",
+    "InputError",
+    "InsertionError",
     "MeshError",
+    "MeshFileError",
     "NeedleplanError",
+    "NeedlePathError",
+    "OutputError",
+    "PointOutsideMeshError",
+    "ScenarioError",
     "SolverError",
+    "WorkLimitError",
     "LinearElastic",
     "NeoHookean",
     "NewtonOptions",

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -22,7 +23,7 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
-from needleplan.errors import NeedleplanError, OutputError, OverrideError
+from needleplan.errors import MeshError, NeedleplanError, OutputError, OverrideError
 from needleplan.output.staging import check_output_directory
 
 app = typer.Typer(
@@ -86,6 +87,18 @@ def _f(x: float, digits: int = 2) -> str:
     return f"{round(float(x), digits) + 0.0:.{digits}f}"
 
 
+def _why(path: Path, exc: Exception) -> str:
+    """Why a file could not be written: a file in the way, or the system's reason."""
+    for parent in Path(path).absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                return f"{parent} is a file, not a folder"
+            break
+    if isinstance(exc, OSError) and exc.strerror:
+        return exc.strerror
+    return str(exc)
+
+
 def _error(text: str, code: int) -> typer.Exit:
     console.print("[bold red]error:[/] ", end="")
     console.print(text, highlight=False, markup=False)
@@ -116,8 +129,6 @@ def _user_errors(source: Path | None = None, out_dir: str | None = None):
         name = str(source) if source is not None else "default scenario"
         if isinstance(exc, OutputError):
             if out_dir is not None:
-                import os
-
                 text = text.removeprefix(f"{os.path.abspath(out_dir or '.')}: ")
                 text = f"--out {out_dir!r}: {text}"
         elif isinstance(exc, OverrideError):
@@ -156,6 +167,16 @@ def _inputs(sc, scenario: Path | None) -> list[Path]:
     return files
 
 
+@contextmanager
+def _stopping(prog):
+    """Stop a progress display (started lazily) on leaving the block."""
+    try:
+        yield
+    finally:
+        if prog is not None:
+            prog.stop()
+
+
 def _progress(total_mm: float, step_mm: float, quiet: bool, label: str = "insertion"):
     if quiet:
         return None, None
@@ -176,6 +197,8 @@ def _progress(total_mm: float, step_mm: float, quiet: bool, label: str = "insert
     task = prog.add_task(label, total=total_mm, info="")
 
     def update(rec) -> None:
+        if count["step"] == 0:
+            prog.start()  # started by the first step: a refusal before it draws no bar
         count["step"] += 1
         prog.update(
             task,
@@ -210,7 +233,7 @@ def simulate(
         with staged_directory(out_dir, protect=_inputs(sc, scenario)) as stage:
             prog, update = _progress(sc.needle.depth_mm, sc.simulation.step_mm, quiet)
             t0 = time.perf_counter()
-            with prog or nullcontext():
+            with _stopping(prog):
                 result, problem = run_simulation(
                     sc, base_dir=base, keep_frames=sc.output.time_series, progress=update
                 )
@@ -572,8 +595,8 @@ def schema(
     except (OSError, NeedleplanError) as exc:
         if _options["debug"]:
             raise
-        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
-        raise _error(f"--output {output}: cannot write the schema ({reason})", 2) from None
+        why = _why(output, exc)
+        raise _error(f"--output {output}: cannot write the schema ({why})", 2) from None
     out.print(f"Wrote {output}")
 
 
@@ -597,7 +620,15 @@ def mesh(
         sc.check_work(base_dir=base, solve=False)
         m = sc.mesh.load(base)
         sc.check_work(m, solve=False)
-        write_mesh(output, m)
+        try:
+            write_mesh(output, m)
+        except (OSError, MeshError) as exc:
+            if _options["debug"]:
+                raise
+            why = _why(output, exc)
+            if why == str(exc) and isinstance(exc, MeshError):
+                raise _error(str(exc), 2) from None  # the writer's message names the file
+            raise _error(f"{output}: cannot write the mesh ({why})", 2) from None
     out.print(QualityReport.from_mesh(m).summary())
     out.print(f"Wrote {output}")
 
