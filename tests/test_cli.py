@@ -130,8 +130,8 @@ def test_mesh_command_writes_a_readable_mesh(tmp_path):
     from needleplan.mesh.io import read_mesh
 
     m = read_mesh(tmp_path / "m.vtu")
-    # the default 10.4 mm phantom: 9 x 7 x 6 BCC cells = corners + centres + face centres
-    cells = (9, 7, 6)
+    # the default 13 mm phantom: 7 x 5 x 5 BCC cells = corners + centres + face centres
+    cells = (7, 5, 5)
     corners = (cells[0] + 1) * (cells[1] + 1) * (cells[2] + 1)
     faces = cells[0] * cells[1] + cells[1] * cells[2] + cells[0] * cells[2]
     assert m.n_nodes == corners + cells[0] * cells[1] * cells[2] + 2 * faces

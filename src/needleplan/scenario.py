@@ -67,7 +67,7 @@ class PhantomMesh(_Model):
     size_mm: Vec3 = [90.0, 70.0, 60.0]
     prostate_centre_mm: Vec3 = [45.0, 25.0, 30.0]
     prostate_semi_axes_mm: Vec3 = [25.0, 22.0, 20.0]
-    element_size_mm: PositiveFloat = 10.4
+    element_size_mm: PositiveFloat = 13.0
     axial_element_size_mm: PositiveFloat | None = None
     band: BandConfig | None = None
     refinement: Annotated[float, Field(gt=0, le=16, allow_inf_nan=False)] = 1.0
