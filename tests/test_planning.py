@@ -204,18 +204,58 @@ def _jump_model(targets):
     return simulate
 
 
-def test_damping_settles_a_map_with_a_jump_that_the_paper_iteration_cycles_on():
+def test_damping_stops_at_a_jump_as_stalled_with_residual_and_step_by_hand():
     targets = np.array([[45.0, 35.0, 30.0], [45.0, 25.0, 30.0], [45.0, 15.0, 30.0]])
     plain = optimize_insertion(_jump_model(targets), targets, FRONT, max_iterations=12)
-    assert plain.stop_reason == "cycle"
+    assert plain.stop_reason == "cycle" and not plain.converged
     damped = optimize_insertion(
         _jump_model(targets), targets, FRONT, max_iterations=12, damping=True
     )
-    assert damped.converged and len(damped.iterations) < 12
-    # it settles next to the jump (z_s = 31 mm): the step halves on each reversal, 2 -> 1 -> 0.5
-    z = [it.parameters[1] for it in damped.iterations]
-    assert z == pytest.approx([30.0, 32.0, 30.0])
-    assert damped.final.error_mm < max(it.error_mm for it in damped.iterations)
+    # By hand. Targets at z = 30 +/- 2 and y - 3: the fitted line is parallel to y, so the
+    # paper's update proposes (x_s, z_s, yaw, pitch, depth) = (45, 30 +/- 2, 0, 0, 58).
+    # 1: from (45, 30, 0, 0, 55): residual (0, 2, 0, 0, 3), w = 1;
+    # 2: from (45, 32, 0, 0, 58): residual (0, -4, 0, 0, 0), reversal: w = 1/2, step -2;
+    # 3: from (45, 30, 0, 0, 58): residual (0, 2, 0, 0, 0), reversal: w = 1/4, step 0.5.
+    residuals = [[0, 2, 0, 0, 3], [0, -4, 0, 0, 0], [0, 2, 0, 0, 0]]
+    steps = [[0, 2, 0, 0, 3], [0, -2, 0, 0, 0], [0, 0.5, 0, 0, 0]]
+    its = damped.iterations
+    assert len(its) == 3
+    np.testing.assert_allclose([it.change for it in its], residuals, atol=1e-9)
+    np.testing.assert_allclose([it.step for it in its], steps, atol=1e-9)
+    assert [it.damping_weight for it in its] == [1.0, 0.5, 0.25]
+    # tolerance of lengths: 1 % of the 58 mm depth (above the 0.1 mm floor)
+    tol = 0.58
+    np.testing.assert_allclose(
+        [it.residual_ratio for it in its], [3 / tol, 4 / tol, 2 / tol], rtol=1e-9
+    )
+    np.testing.assert_allclose([it.step_ratio for it in its], [3 / tol, 2 / tol, 0.5 / tol])
+    # the damped step passes the stop rule, the paper's update would still move 2 mm: stalled
+    assert its[-1].step_converged and not its[-1].residual_converged
+    assert damped.stop_reason == "stalled" and not damped.converged
+    # the plan is the best simulated pose: errors 2 + 2 + sqrt(2^2 + 3^2), 4 + 4 + 4, 2 + 2 + 2
+    np.testing.assert_allclose(damped.errors_mm, [4 + np.sqrt(13), 12.0, 6.0], atol=1e-9)
+    assert damped.final is its[2]
+    d = its[-1].to_dict()
+    assert d["residual"]["z_s_mm"] == pytest.approx(2.0) and d["step"]["z_s_mm"] == 0.5
+    plan = damped.plan_dict()
+    assert plan["iteration"] == 3 and plan["residual_ratio"] == pytest.approx(2 / tol)
+    assert plan["step_converged"] and not plan["residual_converged"]
+
+
+def test_undamped_residual_on_the_affine_map_by_hand():
+    """Pose-independent displaced targets: the residual is the fitted pose minus the start."""
+    targets = np.array([[45.0, 35.0, 30.0], [45.0, 25.0, 30.0], [45.0, 15.0, 30.0]])
+    w = np.array([1.5, -3.0, -2.0])
+    res = optimize_insertion(lambda pose: targets + w, targets, FRONT)
+    first, second = res.iterations
+    # start (45, 30, 0, 0, 55); the fitted line is x = 46.5, z = 28, tip at y = 12: depth 58
+    np.testing.assert_allclose(first.change, [1.5, -2.0, 0.0, 0.0, 3.0], atol=1e-9)
+    np.testing.assert_allclose(first.step, first.change)
+    assert first.residual_ratio == pytest.approx(3.0 / 0.58)
+    np.testing.assert_allclose(second.change, 0.0, atol=1e-9)
+    assert second.residual_ratio == pytest.approx(0.0, abs=1e-6)
+    assert res.converged and res.stop_reason == "converged"
+    assert res.plan_dict()["residual_converged"] is True
 
 
 def test_damping_reaches_the_same_fixed_point_on_a_smooth_model():
@@ -233,3 +273,84 @@ def test_damping_reaches_the_same_fixed_point_on_a_smooth_model():
     np.testing.assert_allclose(
         b.final.pose.insertion_point, a.final.pose.insertion_point, atol=1e-6
     )
+
+
+def test_robustness_of_a_plan_on_the_affine_map_matches_the_geometry():
+    """Displaced targets fixed on a line parallel to y: errors of the perturbed needles by hand."""
+    from needleplan.planning.robustness import plan_robustness
+
+    targets = np.array([[45.0, 35.0, 30.0], [45.0, 25.0, 30.0], [45.0, 15.0, 30.0]])
+    displaced = targets + np.array([1.5, -3.0, -2.0])  # at y = 32, 22, 12: 38, 48, 58 mm in
+
+    def simulate(pose):
+        return displaced
+
+    res = optimize_insertion(simulate, targets, FRONT)
+    plan = res.final
+    assert plan.pose.depth_mm == pytest.approx(58.0)
+    rob = plan_robustness(simulate, plan.pose, plan.targets_final)
+    assert rob.plan_error_mm == pytest.approx(0.0, abs=1e-9)
+    # 0.5 mm short: the distal target lies 0.5 mm beyond the tip; 0.5 mm deeper: no error
+    assert rob.error("depth_mm", -0.5) == pytest.approx(0.5, abs=1e-9)
+    assert rob.error("depth_mm", 0.5) == pytest.approx(0.0, abs=1e-9)
+    # turned by 0.5 deg about the entry: each target is s sin(0.5 deg) off the needle
+    turned = (38.0 + 48.0 + 58.0) * np.sin(np.radians(0.5))
+    for name in ("yaw_deg", "pitch_deg"):
+        for d in (-0.5, 0.5):
+            assert rob.error(name, d) == pytest.approx(turned, rel=1e-9)
+    assert rob.max_error_mm == pytest.approx(turned, rel=1e-9)
+    data = rob.to_dict()
+    assert len(data["perturbations"]) == 6 and data["max_error_mm"] == pytest.approx(turned)
+
+
+def test_robustness_on_a_depth_dependent_model_matches_the_closed_form():
+    """Deeper insertions drag the targets: u = x + w - a (d - 55) e_y, fixed point d = 61 mm."""
+    from needleplan.planning.robustness import plan_robustness
+
+    targets = np.array([[45.0, 35.0, 30.0], [45.0, 25.0, 30.0], [45.0, 15.0, 30.0]])
+    a = 0.5
+    w = np.array([0.0, -3.0, 0.0])
+
+    def simulate(pose):
+        return targets + w - a * (pose.depth_mm - 55.0) * np.array([0.0, 1.0, 0.0])
+
+    res = optimize_insertion(
+        simulate,
+        targets,
+        FRONT,
+        tolerance_rel=1e-12,
+        min_step_mm=1e-10,
+        min_step_deg=1e-10,
+        max_iterations=100,
+    )
+    assert res.converged
+    # tip at y = 70 - d meets the distal target at y = 12 - a (d - 55): d = 61 mm
+    assert res.final.pose.depth_mm == pytest.approx(61.0, abs=1e-8)
+    rob = plan_robustness(simulate, res.final.pose, res.final.targets_final)
+    # 0.5 mm shallower: the distal target moves back by a 0.5, the tip by 0.5: (1 - a) 0.5 short
+    assert rob.error("depth_mm", -0.5) == pytest.approx((1 - a) * 0.5, abs=1e-7)
+    assert rob.error("depth_mm", 0.5) == pytest.approx(0.0, abs=1e-7)
+    # targets at y = 29, 19, 9: 41, 51, 61 mm along the needle
+    turned = (41.0 + 51.0 + 61.0) * np.sin(np.radians(0.5))
+    for name in ("yaw_deg", "pitch_deg"):
+        for d in (-0.5, 0.5):
+            assert rob.error(name, d) == pytest.approx(turned, rel=1e-6)
+
+
+def test_robustness_records_a_failed_perturbed_insertion():
+    from needleplan.errors import NeedleplanError
+    from needleplan.planning.robustness import plan_robustness
+
+    targets = np.array([[45.0, 35.0, 30.0], [45.0, 15.0, 30.0]])
+    pose = initial_pose(targets, FRONT)
+
+    def simulate(p):
+        if p.depth_mm > 55.0:
+            raise NeedleplanError("the tip left the mesh")
+        return targets
+
+    rob = plan_robustness(simulate, pose, targets)
+    assert np.isnan(rob.error("depth_mm", 0.5)) and np.isnan(rob.max_error_mm)
+    row = next(p for p in rob.to_dict()["perturbations"] if p["delta"] == 0.5)
+    assert row["error_mm"] is None and "left the mesh" in row["failure"]
+    assert rob.error("depth_mm", -0.5) == pytest.approx(0.5)

@@ -41,6 +41,8 @@ def reduced(tmp_path_factory):
             "mesh.element_size_mm=18",
             "--set",
             "simulation.step_mm=2",
+            "--no-paper-resolution",
+            "--no-robustness",
         ],
     )
     assert res.exit_code == 0, res.output
@@ -64,7 +66,14 @@ def test_reduced_reproduce_writes_the_report(reduced):
             "depth_mm",
         ):
             assert key in s
-        assert s["stop_reason"] in ("converged", "cycle")
+        assert s["stop_reason"] in ("converged", "cycle", "stalled")
+        # the plan's undamped residual and damped step, as recorded in its iteration
+        plan_it = s["history"][[h["error_mm"] for h in s["history"]].index(s["last_error_mm"])]
+        assert s["residual_ratio"] == plan_it["residual_ratio"]
+        assert s["step_ratio"] == plan_it["step_ratio"]
+        assert s["converged"] == (s["residual_ratio"] <= 1.0)
+        assert s["robustness"] is None
+        assert s["mesh_nodes"] > 0
         assert s["last_error_mm"] < s["first_error_mm"]
         assert s["last_error_mm"] < 1.0
         assert s["iterations"] == len(s["history"])
@@ -77,10 +86,31 @@ def test_reduced_reproduce_writes_the_report(reduced):
     assert [s["set"] for s in data["paper_rule"]] == [5, 9]  # the undamped comparison
     assert "(d) The paper's exact update" in (out / "comparison.md").read_text()
     assert data["nelder_mead"][0]["n_simulations"] <= 9
+    assert data["paper_resolution"] is None
+    # the paper's rule (undamped) is what Table II compares with the paper's iteration counts
+    table2 = (out / "table2.md").read_text()
+    pr5 = next(p for p in data["paper_rule"] if p["set"] == 5)
+    row = next(r for r in table2.splitlines() if r.startswith("| 5 |"))
+    assert row.startswith(f"| 5 | {pr5['n_simulations']} | 3 | {pr5['stop_reason']} |")
+    assert "Robustness of the plans" not in table2
+    # Table III lists the paper's targets in the paper's order (y = 15, 25, 35)
+    t3 = (out / "table3.md").read_text().splitlines()
+    assert [r.split("|")[1].strip() for r in t3[2:5]] == [
+        "1st target location (mm)",
+        "2nd target location (mm)",
+        "3rd target location (mm)",
+    ]
+    assert [r.split("|")[3].strip() for r in t3[2:5]] == [
+        "(45, 15, 30)",
+        "(45, 25, 30)",
+        "(45, 35, 30)",
+    ]
+    assert "yaw in y-z toward +z" in (out / "yaw_pitch.md").read_text()
     for name in (
         "table2.md",
         "table3.md",
         "comparison.md",
+        "yaw_pitch.md",
         "fig5_target_grid.png",
         "error_history.png",
         "fig4_set5.png",
@@ -88,3 +118,80 @@ def test_reduced_reproduce_writes_the_report(reduced):
         assert (out / name).stat().st_size > 100
     assert "| 5 |" in (out / "table2.md").read_text()
     assert "Table II" in text and "| 9 |" in text
+
+
+def _tiny(element_size_mm):
+    from needleplan.scenario import load_scenario
+
+    return load_scenario(None, [f"mesh.element_size_mm={element_size_mm}", "simulation.step_mm=2"])
+
+
+def test_paper_preset_is_the_13_mm_phantom_whatever_the_element_size():
+    from needleplan.scenario import MESH_PRESETS, load_scenario
+
+    assert MESH_PRESETS["paper"] == {"element_size_mm": 13.0}
+    sc = load_scenario(None, ["mesh.element_size_mm=8", "mesh.preset=paper"])
+    assert sc.mesh.element_size_mm == 13.0 and sc.mesh.preset == "paper"
+    mesh = sc.mesh.load()
+    ref = load_scenario(None, ["mesh.element_size_mm=13"]).mesh.load()
+    assert mesh.n_nodes == ref.n_nodes == 653 and mesh.n_elements == 2480
+    # with the bottom face held, 570 free nodes: the paper's node count
+    fixed, _ = sc.supports.build(mesh)
+    assert mesh.n_nodes - fixed.size == 570
+
+
+def test_second_resolution_is_skipped_when_it_simulates_the_same():
+    from needleplan.experiments.reproduce import second_resolution_tasks
+
+    a = _tiny(18)
+    assert second_resolution_tasks(a, None, [5]) == []
+    assert second_resolution_tasks(a, a, [5]) == []
+    same = a.model_copy(update={"mesh": a.mesh.model_copy(update={"preset": "paper"})})
+    assert second_resolution_tasks(a, same, [5]) == []  # the preset's name alone changes nothing
+    b = _tiny(20)
+    tasks = second_resolution_tasks(a, b, [5, 9], robustness=True)
+    assert sorted((t.set_id, t.method) for t in tasks) == [
+        (5, "linefit"),
+        (5, "paper-rule"),
+        (9, "linefit"),
+        (9, "paper-rule"),
+    ]
+    assert all(t.scenario["mesh"]["element_size_mm"] == 20 for t in tasks)
+    assert [t.robustness for t in tasks if t.method == "linefit"] == [True, True]
+
+
+def test_reproduce_tabulates_table_ii_at_two_resolutions():
+    from needleplan.experiments.reproduce import run_reproduction, table2_markdown
+
+    main, paper = _tiny(22), _tiny(25)
+    data = run_reproduction(
+        main,
+        paper_scenario=paper,
+        sets=[5],
+        baseline_sets=[],
+        compare_linear=False,
+        robustness=True,
+        workers=1,
+    )
+    for s in (data["sets"][0], data["paper_resolution"]["sets"][0]):
+        rob = s["robustness"]
+        assert [(p["parameter"], p["delta"]) for p in rob["perturbations"]] == [
+            ("depth_mm", -0.5),
+            ("depth_mm", 0.5),
+            ("yaw_deg", -0.5),
+            ("yaw_deg", 0.5),
+            ("pitch_deg", -0.5),
+            ("pitch_deg", 0.5),
+        ]
+        assert rob["plan_error_mm"] == pytest.approx(s["last_error_mm"])
+        assert rob["max_error_mm"] == max(p["error_mm"] for p in rob["perturbations"])
+    pr = data["paper_resolution"]
+    assert not pr["same_as_default"]
+    n_main, n_paper = data["sets"][0]["mesh_nodes"], pr["sets"][0]["mesh_nodes"]
+    assert n_paper < n_main  # the coarser mesh
+    assert [e["set"] for e in pr["paper_rule"]] == [5]
+    text = table2_markdown(data)
+    assert f"paper's resolution ({n_paper} nodes" in text
+    assert f"default resolution ({n_main} nodes" in text
+    # paper's rule, damped and robustness rows, at each resolution
+    assert text.count("| 5 |") == 6 and text.count("Robustness of the plans") == 2

@@ -5,6 +5,7 @@ import pytest
 
 from needleplan.experiments.yaw_pitch import (
     OURS,
+    PAPER_READING,
     PAPER_SET5,
     READINGS,
     check_readings,
@@ -24,6 +25,8 @@ def test_our_reading_is_our_convention_and_all_readings_are_unit_vectors():
         dirs = [r.direction(yaw, pitch) for r in READINGS]
         np.testing.assert_allclose(np.linalg.norm(dirs, axis=1), 1.0)
     assert len({r.name for r in READINGS}) == 8
+    for r in READINGS:  # angles() inverts direction()
+        np.testing.assert_allclose(r.angles(r.direction(7.84, -2.97)), (7.84, -2.97))
     # yaw in the vertical plane toward +z raises the needle as it goes in
     v = next(r for r in READINGS if r.yaw_plane == "y-z" and r.yaw_sign == 1).direction(10, 0)
     np.testing.assert_allclose(v, [0.0, -np.cos(np.radians(10)), np.sin(np.radians(10))])
@@ -56,6 +59,7 @@ def test_the_paper_is_consistent_only_with_yaw_in_the_vertical_plane():
     assert len(consistent) == 1
     best = consistent[0]
     assert best["reading"].startswith("yaw in y-z toward +z")
+    assert best["reading"] == PAPER_READING.name
     assert best["implied_first_error_mm"] == pytest.approx(PAPER_SET5["first_error_mm"], rel=0.15)
     # every other reading is off by at least 2x
     assert all(r["ratio"] > 2.0 for r in rows if r is not best)

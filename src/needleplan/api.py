@@ -8,6 +8,7 @@ from pathlib import Path
 from needleplan.insertion import InsertionResult, StepRecord, simulate_insertion
 from needleplan.needle.pose import NeedlePose
 from needleplan.planning.linefit import FrontPlane, PlanIteration, PlanResult, optimize_insertion
+from needleplan.planning.robustness import plan_robustness
 from needleplan.scenario import Problem, Scenario
 
 
@@ -44,10 +45,14 @@ def plan(
     base_dir: str | Path | None = None,
     callback: Callable[[PlanIteration], None] | None = None,
     progress: Callable[[StepRecord], None] | None = None,
+    robustness: bool = True,
 ) -> tuple[PlanResult, Problem]:
     """Optimize insertion point, heading and depth for the scenario's targets (paper, sec. IV).
 
     The scenario's needle pose is ignored: the optimizer starts on the undeformed target line.
+    With ``robustness`` the plan is re-simulated with depth +/- 0.5 mm and yaw, pitch
+    +/- 0.5 deg (six more insertions); the :class:`~needleplan.planning.robustness.Robustness`
+    is in ``result.extra["robustness"]``.
     """
     sc = scenario or Scenario.default()
     problem = sc.build(Path(base_dir) if base_dir else None)
@@ -69,4 +74,7 @@ def plan(
         callback=callback,
         damping=opt.adaptive_damping,
     )
+    if robustness:
+        final = result.final
+        result.extra["robustness"] = plan_robustness(simulate, final.pose, final.targets_final)
     return result, problem

@@ -41,6 +41,13 @@ SetOpt = Annotated[
     typer.Option("--set", "-s", help="Override a scenario field: dotted.field=value (repeatable)."),
 ]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress display.")]
+RobustnessOpt = Annotated[
+    bool,
+    typer.Option(
+        help="Re-simulate each plan with depth +/- 0.5 mm, yaw and pitch +/- 0.5 deg "
+        "(six more insertions per plan)."
+    ),
+]
 
 
 def _f(x: float, digits: int = 2) -> str:
@@ -156,14 +163,16 @@ def simulate(
 
 def _plan_dict(result) -> dict:
     final = result.final
+    rob = result.extra.get("robustness")
     return {
         "converged": result.converged,
         "stop_reason": result.stop_reason,
         "targets_initial": result.targets_initial.tolist(),
         "iterations": [it.to_dict() for it in result.iterations],
-        "plan": {**final.pose.to_dict(), "error_mm": final.error_mm},
+        "plan": result.plan_dict(),
         "first_error_mm": result.iterations[0].error_mm,
         "last_error_mm": final.error_mm,
+        "robustness": rob.to_dict() if rob is not None else None,
     }
 
 
@@ -171,7 +180,8 @@ def _print_plan(data: dict) -> None:
     from rich.table import Table
 
     table = Table(title="Optimizer iterations")
-    for col in ("iter", "x_s mm", "z_s mm", "yaw deg", "pitch deg", "depth mm", "error mm"):
+    cols = ("iter", "x_s mm", "z_s mm", "yaw deg", "pitch deg", "depth mm", "error mm")
+    for col in (*cols, "residual/tol", "step/tol"):
         table.add_column(col, justify="right")
     for k, it in enumerate(data["iterations"], 1):
         p = it["insertion_point"]
@@ -179,12 +189,15 @@ def _print_plan(data: dict) -> None:
             str(k),
             *(_f(v) for v in (p[0], p[2], it["yaw_deg"], it["pitch_deg"], it["depth_mm"])),
             _f(it["error_mm"]),
+            _f(it["residual_ratio"]),
+            _f(it["step_ratio"]),
         )
     out.print(table)
     plan = data["plan"]
     p = plan["insertion_point"]
     status = {
         "converged": "Converged",
+        "stalled": "NOT converged (the damped step stalled; best pose kept)",
         "cycle": "Stopped on a 2-cycle (best pose kept)",
         "iteration limit": "NOT converged (iteration limit; best pose kept)",
     }[data["stop_reason"]]
@@ -193,8 +206,17 @@ def _print_plan(data: dict) -> None:
         f"{len(data['iterations'])} simulations: insert at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) "
         f"mm, yaw {_f(plan['yaw_deg'])} deg, pitch {_f(plan['pitch_deg'])} deg, depth "
         f"{plan['depth_mm']:.2f} mm; error {data['first_error_mm']:.2f} -> "
-        f"{data['last_error_mm']:.2f} mm"
+        f"{data['last_error_mm']:.2f} mm; undamped residual {_f(plan['residual_ratio'])} x "
+        "the tolerance"
     )
+    rob = data.get("robustness")
+    if rob is not None:
+        parts = [
+            f"{r['parameter'].rsplit('_', 1)[0]} {r['delta']:+g}: "
+            + ("failed" if r["error_mm"] is None else f"{r['error_mm']:.2f}")
+            for r in rob["perturbations"]
+        ]
+        out.print("Robustness, error mm with " + ", ".join(parts))
 
 
 @app.command()
@@ -203,6 +225,7 @@ def optimize(
     out_dir: OutOpt = Path("needleplan-plan"),
     overrides: SetOpt = None,
     quiet: QuietOpt = False,
+    robustness: RobustnessOpt = True,
 ) -> None:
     """Optimize insertion point, heading and depth (the paper's method); write plan.json."""
     from needleplan.api import plan as run_plan
@@ -244,6 +267,7 @@ def optimize(
                 base_dir=scenario.parent if scenario else None,
                 callback=on_iteration,
                 progress=on_step,
+                robustness=robustness,
             )
         data = _plan_dict(result)
         data["wall_time_s"] = time.perf_counter() - t0
@@ -285,12 +309,21 @@ def reproduce(
     workers: Annotated[
         int | None, typer.Option(help="Parallel processes (default: cores).")
     ] = None,
+    paper_resolution: Annotated[
+        bool,
+        typer.Option(
+            help="Also run Table II at the paper's resolution (mesh.preset=paper); "
+            "--no-paper-resolution for quick runs."
+        ),
+    ] = True,
+    robustness: RobustnessOpt = True,
     quiet: QuietOpt = False,
 ) -> None:
     """Reproduce the paper's experiment: nine target sets, Tables II-III, figures, comparisons."""
     from needleplan.experiments.reproduce import (
         build_tasks,
         run_reproduction,
+        second_resolution_tasks,
         table2_markdown,
         write_report,
     )
@@ -316,7 +349,11 @@ def reproduce(
                 f"--sets/--baseline-sets: expected numbers like 1,5,9 or 1-9, "
                 f"got {sets!r} / {baseline_sets!r}"
             ) from None
+        paper_sc = (
+            _load(None, [*(overrides or []), "mesh.preset=paper"]) if paper_resolution else None
+        )
         n_tasks = len(build_tasks(sc, set_list, base_list, linear, max_evaluations))
+        n_tasks += len(second_resolution_tasks(sc, paper_sc, set_list))
         prog = (
             None
             if quiet
@@ -336,6 +373,8 @@ def reproduce(
                 rows[key] = prog.add_task(f"set {msg['set']} {msg['method']}", total=None, info="")
             if "iteration" in msg:
                 info = f"iteration {msg['iteration']}: error {msg['error_mm']:.2f} mm"
+            elif "robustness" in msg:
+                info = "robustness: 6 perturbed insertions"
             else:
                 info = f"simulation {msg['evaluation']}: best error {msg['error_mm']:.2f} mm"
             prog.update(rows[key], info=info)
@@ -344,10 +383,12 @@ def reproduce(
         with prog or nullcontext():
             data = run_reproduction(
                 sc,
+                paper_scenario=paper_sc,
                 sets=set_list,
                 baseline_sets=base_list,
                 compare_linear=linear,
                 max_evaluations=max_evaluations,
+                robustness=robustness,
                 workers=workers,
                 progress=report if prog is not None else None,
             )
@@ -357,7 +398,7 @@ def reproduce(
     out.print(table2_markdown(data), markup=False, highlight=False)
     out.print(
         f"Wall time {data['wall_time_s']:.0f} s. Report in {out_dir}/ "
-        "(reproduce.json, table2.md, table3.md, comparison.md, figures)"
+        "(reproduce.json, table2.md, table3.md, comparison.md, yaw_pitch.md, figures)"
     )
 
 
@@ -367,7 +408,7 @@ def demo(
     quiet: QuietOpt = False,
 ) -> None:
     """The main job on the embedded default scenario: plan set 5, then simulate the plan."""
-    optimize(None, out_dir / "plan", None, quiet)
+    optimize(None, out_dir / "plan", None, quiet, True)
     plan = json.loads((out_dir / "plan" / "plan.json").read_text())["plan"]
     p = plan["insertion_point"]
     needle = [

@@ -41,8 +41,18 @@ class _Model(BaseModel):
 
 
 # ----------------------------------------------------------------------------------- mesh
+#: Named resolutions of the phantom: the fields a ``mesh.preset`` sets (over any given value).
+#: "paper": the paper's resolution (Table I: 570 nodes, 2801 tets), reconstructed as the 13 mm
+#: BCC phantom (653 nodes, 2480 tets; 570 nodes free with the bottom face held).
+MESH_PRESETS: dict[str, dict[str, Any]] = {"paper": {"element_size_mm": 13.0}}
+
+
 class PhantomMesh(_Model):
-    """The built-in block with an ellipsoidal prostate (deterministic BCC mesh)."""
+    """The built-in block with an ellipsoidal prostate (deterministic BCC mesh).
+
+    ``preset`` names a resolution (:data:`MESH_PRESETS`); its values replace the resolution
+    fields, so ``--set mesh.preset=paper`` gives the paper's resolution whatever the default.
+    """
 
     kind: Literal["phantom"] = "phantom"
     size_mm: Vec3 = [90.0, 70.0, 60.0]
@@ -50,6 +60,14 @@ class PhantomMesh(_Model):
     prostate_semi_axes_mm: Vec3 = [25.0, 22.0, 20.0]
     element_size_mm: PositiveFloat = 13.0
     snap_interface: bool = True
+    preset: Literal["paper"] | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _apply_preset(cls, data: Any) -> Any:
+        if isinstance(data, dict) and data.get("preset") in MESH_PRESETS:
+            data = {**data, **MESH_PRESETS[data["preset"]]}
+        return data
 
     @field_validator("size_mm", "prostate_semi_axes_mm")
     @classmethod

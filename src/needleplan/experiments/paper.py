@@ -78,9 +78,10 @@ class Task:
     """One unit of work: a target set, a method, and the scenario (as a dict)."""
 
     set_id: int
-    method: str  # "linefit" | "linear" | "nelder-mead"
+    method: str  # "linefit" | "paper-rule" | "linear" | "nelder-mead"
     scenario: dict[str, Any]
     max_evaluations: int = 40
+    robustness: bool = False  # re-simulate the plan at depth +/- 0.5 mm, heading +/- 0.5 deg
 
 
 def _front(sc: Scenario) -> FrontPlane:
@@ -89,7 +90,10 @@ def _front(sc: Scenario) -> FrontPlane:
     raise ValueError("the paper's experiment needs the phantom mesh (front face y = y_max)")
 
 
-def _simulator(sc: Scenario, targets: np.ndarray, model: str | None = None) -> Callable:
+def _simulator(
+    sc: Scenario, targets: np.ndarray, model: str | None = None
+) -> tuple[Callable[[NeedlePose], np.ndarray], int]:
+    """``simulate(pose) -> displaced targets`` on the scenario's tissue, and its node count."""
     if model is not None:
         sc = sc.model_copy(update={"material": sc.material.model_copy(update={"model": model})})
     problem = sc.build()
@@ -99,7 +103,7 @@ def _simulator(sc: Scenario, targets: np.ndarray, model: str | None = None) -> C
             problem.tissue, pose, problem.law, targets, problem.settings
         ).targets_final
 
-    return simulate
+    return simulate, problem.tissue.mesh.n_nodes
 
 
 def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
@@ -119,7 +123,7 @@ def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None)
         opt = sc.optimizer
         if task.method in ("linefit", "linear", "paper-rule"):
             model = "linear" if task.method == "linear" else None
-            simulate = _simulator(sc, targets, model)
+            simulate, n_nodes = _simulator(sc, targets, model)
             done: list[PlanIteration] = []
 
             def on_iteration(it: PlanIteration) -> None:
@@ -152,16 +156,27 @@ def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None)
                 "yaw_deg": final.pose.yaw_deg,
                 "pitch_deg": final.pose.pitch_deg,
                 "depth_mm": final.pose.depth_mm,
+                "plan": res.plan_dict(),
+                "residual_ratio": final.residual_ratio,
+                "step_ratio": final.step_ratio,
+                "mesh_nodes": n_nodes,
+                "robustness": None,
             }
+            if task.robustness:
+                from needleplan.planning.robustness import plan_robustness
+
+                say(robustness=True)
+                rob = plan_robustness(simulate, final.pose, final.targets_final)
+                out["robustness"] = rob.to_dict()
             if task.method == "linear":
                 # the linear plan inserted into the (true) neo-Hookean tissue
-                nh = _simulator(sc, targets, "neo-hookean")
+                nh, _ = _simulator(sc, targets, "neo-hookean")
                 displaced = nh(final.pose)
                 out["error_in_neo_hookean_mm"] = target_error(final.pose, displaced)
         elif task.method == "nelder-mead":
             from scipy.optimize import minimize
 
-            simulate = _simulator(sc, targets)
+            simulate, n_nodes = _simulator(sc, targets)
             start = pose_parameters(initial_pose(targets, plane), plane)
             evals: list[tuple[list[float], float]] = []
 
@@ -204,6 +219,7 @@ def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None)
                 "pitch_deg": pose.pitch_deg,
                 "depth_mm": pose.depth_mm,
                 "history_mm": [e for _, e in evals],
+                "mesh_nodes": n_nodes,
             }
         else:
             raise ValueError(f"unknown method {task.method!r}")

@@ -6,11 +6,15 @@ Files written (all in one output directory, staged so that a failed run writes n
   with ``set``, ``targets``, ``iterations`` (number of simulations), ``first_error_mm``,
   ``last_error_mm`` (error of the plan: the last simulation when converged, else the best),
   ``insertion_point``, ``yaw_deg``, ``pitch_deg``, ``depth_mm`` (the plan), ``converged``,
-  ``stop_reason`` (converged, cycle, iteration limit), ``history`` (every simulation)),
-  ``linear``, ``nelder_mead`` and ``paper_rule`` (the comparisons), ``paper`` (the published
-  values),
-  ``wall_time_s``, ``scenario``;
-- ``table2.md``, ``table3.md``: our Tables II and III beside the paper's;
+  ``stop_reason`` (converged, stalled, cycle, iteration limit), ``residual_ratio`` and
+  ``step_ratio`` (the plan's undamped residual and damped step over their tolerance),
+  ``robustness`` (errors at depth +/- 0.5 mm, yaw and pitch +/- 0.5 deg, or null),
+  ``mesh_nodes``, ``history`` (every simulation)),
+  ``linear``, ``nelder_mead`` and ``paper_rule`` (the comparisons), ``paper_resolution``
+  (``sets`` and ``paper_rule`` at the paper's resolution, ``same_as_default``, ``scenario``;
+  null when skipped), ``paper`` (the published values), ``wall_time_s``, ``scenario``;
+- ``table2.md``, ``table3.md``: our Tables II (at both resolutions) and III beside the paper's;
+- ``yaw_pitch.md``: which reading of the paper's yaw and pitch its Tables II and III support;
 - ``comparison.md``: no compensation vs optimized, Nelder-Mead vs the paper's method, linear vs
   neo-Hookean tissue model, the paper's undamped update vs our adaptive damping;
 - ``fig4_set5.png`` (iterations of set 5 in 3D), ``fig4_setN_views.png`` (side and top views of
@@ -54,16 +58,44 @@ def build_tasks(
     baseline_sets: Sequence[int],
     compare_linear: bool,
     max_evaluations: int,
+    robustness: bool = False,
 ) -> list[Task]:
-    """The task list, longest first (Nelder-Mead, then the paper's method, then linear)."""
+    """The task list, longest first (Nelder-Mead, then the paper's method, then linear).
+
+    With ``robustness`` the plans of the scenario's own method (``linefit``) are re-simulated
+    at depth +/- 0.5 mm and heading +/- 0.5 deg.
+    """
     raw = scenario.model_dump(mode="json")
     tasks = [Task(s, "nelder-mead", raw, max_evaluations) for s in baseline_sets]
-    tasks += [Task(s, "linefit", raw) for s in sets]
+    tasks += [Task(s, "linefit", raw, robustness=robustness) for s in sets]
     if scenario.optimizer.adaptive_damping:
         tasks += [Task(s, "paper-rule", raw) for s in sets]
     if compare_linear:
         tasks += [Task(s, "linear", raw) for s in sets]
     return tasks
+
+
+def _resolution_key(scenario: Scenario) -> dict[str, Any]:
+    """The scenario without the preset's name: equal keys mean the same simulations."""
+    raw = scenario.model_dump(mode="json")
+    raw["mesh"].pop("preset", None)
+    return raw
+
+
+def second_resolution_tasks(
+    scenario: Scenario,
+    second: Scenario | None,
+    sets: Sequence[int],
+    robustness: bool = False,
+) -> list[Task]:
+    """Table II tasks (our method and the paper's rule) of the second resolution.
+
+    None when ``second`` is None or simulates exactly what ``scenario`` does (then its
+    Table II is the first one).
+    """
+    if second is None or _resolution_key(second) == _resolution_key(scenario):
+        return []
+    return build_tasks(second, sets, (), False, 0, robustness)
 
 
 def run_tasks(
@@ -93,24 +125,8 @@ def run_tasks(
             return [f.result() for f in futures]
 
 
-def run_reproduction(
-    scenario: Scenario | None = None,
-    *,
-    sets: Sequence[int] = tuple(range(1, 10)),
-    baseline_sets: Sequence[int] = (1, 5, 9),
-    compare_linear: bool = True,
-    max_evaluations: int = 40,
-    workers: int | None = None,
-    progress: Progress | None = None,
-) -> dict[str, Any]:
-    """Run the experiment; returns the content of reproduce.json."""
-    sc = scenario or Scenario.default()
-    unknown = sorted((set(sets) | set(baseline_sets)) - set(target_sets()))
-    if unknown:
-        raise ValueError(f"target sets must be in 1..9, got {unknown}")
-    t0 = time.perf_counter()
-    tasks = build_tasks(sc, sets, baseline_sets, compare_linear, max_evaluations)
-    results = run_tasks(tasks, workers, progress)
+def _table2_entries(results: Sequence[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """Results grouped by method and sorted by set; ``linefit`` entries in the sets format."""
     by = {
         m: sorted((r for r in results if r["method"] == m), key=lambda r: r["set"])
         for m in ("linefit", "linear", "nelder-mead", "paper-rule")
@@ -130,17 +146,63 @@ def run_reproduction(
                 "depth_mm",
                 "converged",
                 "stop_reason",
+                "residual_ratio",
+                "step_ratio",
+                "robustness",
+                "mesh_nodes",
                 "wall_time_s",
             )
         }
         entry["iterations"] = r["n_simulations"]
         entry["history"] = r["iterations"]
         sets_out.append(entry)
+    return {"sets": sets_out, **{k: v for k, v in by.items() if k != "linefit"}}
+
+
+def run_reproduction(
+    scenario: Scenario | None = None,
+    *,
+    paper_scenario: Scenario | None = None,
+    sets: Sequence[int] = tuple(range(1, 10)),
+    baseline_sets: Sequence[int] = (1, 5, 9),
+    compare_linear: bool = True,
+    max_evaluations: int = 40,
+    robustness: bool = True,
+    workers: int | None = None,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Run the experiment; returns the content of reproduce.json.
+
+    ``scenario`` (default: the embedded default) runs everything; ``paper_scenario`` (for
+    example the same with ``mesh.preset = "paper"``; None: skipped) runs Table II again (our
+    method and the paper's rule) at its resolution. When it simulates exactly what
+    ``scenario`` does, it is not run twice (``paper_resolution.same_as_default``).
+    """
+    sc = scenario or Scenario.default()
+    unknown = sorted((set(sets) | set(baseline_sets)) - set(target_sets()))
+    if unknown:
+        raise ValueError(f"target sets must be in 1..9, got {unknown}")
+    t0 = time.perf_counter()
+    tasks = build_tasks(sc, sets, baseline_sets, compare_linear, max_evaluations, robustness)
+    second = second_resolution_tasks(sc, paper_scenario, sets, robustness)
+    results = run_tasks(tasks + second, workers, progress)
+    main = _table2_entries(results[: len(tasks)])
+    paper_resolution: dict[str, Any] | None = None
+    if paper_scenario is not None:
+        same = not second
+        other = main if same else _table2_entries(results[len(tasks) :])
+        paper_resolution = {
+            "same_as_default": same,
+            "sets": other["sets"],
+            "paper_rule": other["paper-rule"],
+            "scenario": paper_scenario.model_dump(mode="json"),
+        }
     return {
-        "sets": sets_out,
-        "linear": by["linear"],
-        "nelder_mead": by["nelder-mead"],
-        "paper_rule": by["paper-rule"],
+        "sets": main["sets"],
+        "linear": main["linear"],
+        "nelder_mead": main["nelder-mead"],
+        "paper_rule": main["paper-rule"],
+        "paper_resolution": paper_resolution,
         "paper": {
             "table2": {
                 str(k): dict(zip(("iterations", "first_error_mm", "last_error_mm"), v, strict=True))
@@ -149,50 +211,152 @@ def run_reproduction(
             "table3": PAPER_TABLE_III,
         },
         "wall_time_s": time.perf_counter() - t0,
-        "workers": max(1, min(workers or os.cpu_count() or 1, len(tasks))),
+        "workers": max(1, min(workers or os.cpu_count() or 1, len(tasks) + len(second))),
         "scenario": sc.model_dump(mode="json"),
     }
 
 
 # ----------------------------------------------------------------------------------- report
-def table2_markdown(data: dict[str, Any]) -> str:
-    """Table II, ours beside the paper's."""
-    rows = [
-        "| Set | Iterations (ours) | Iterations (paper) | 1st iteration error mm (ours) "
-        "| (paper) | Last iteration error mm (ours) | (paper) | stop |",
-        "|---|---|---|---|---|---|---|---|",
+def _ratio(x: float | None) -> str:
+    return "-" if x is None else f"{x:.2f}"
+
+
+def _robust(e: dict[str, Any]) -> str:
+    rob = e.get("robustness")
+    if not rob:
+        return "-"
+    errs = {(p["parameter"], p["delta"]): p["error_mm"] for p in rob["perturbations"]}
+
+    def pair(name: str) -> str:
+        vals = [errs.get((name, d)) for d in sorted({d for n, d in errs if n == name})]
+        return " / ".join("failed" if v is None else f"{v:.2f}" for v in vals)
+
+    return f"{pair('depth_mm')} | {pair('yaw_deg')} | {pair('pitch_deg')}"
+
+
+def _table2_block(sets: list[dict[str, Any]], paper_rule: list[dict[str, Any]]) -> list[str]:
+    """Markdown lines of Table II for one resolution (see :func:`table2_markdown`)."""
+    undamped = paper_rule or [
+        {**e, "n_simulations": e["iterations"]} for e in sets
+    ]  # without damping our method is the paper's rule
+    lines = [
+        "The paper's rule (its undamped update; stop when it would change every parameter by "
+        "less than the tolerance), the only one whose iteration counts compare with the "
+        "paper's:",
+        "",
+        "| Set | Iterations (ours) | Iterations (paper) | stop | 1st iteration error mm (ours) "
+        "| (paper) | Last iteration error mm (ours) | (paper) | residual/tol |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
-    for e in data["sets"]:
+    for e in undamped:
         it, first, last = PAPER_TABLE_II[e["set"]]
-        rows.append(
-            f"| {e['set']} | {e['iterations']} | {it} | {e['first_error_mm']:.1f} | {first} "
-            f"| {e['last_error_mm']:.2f} | {last} | {e['stop_reason']} |"
+        lines.append(
+            f"| {e['set']} | {e['n_simulations']} | {it} | {e['stop_reason']} "
+            f"| {e['first_error_mm']:.1f} | {first} | {e['last_error_mm']:.2f} | {last} "
+            f"| {_ratio(e.get('residual_ratio'))} |"
         )
-    return "\n".join(rows) + "\n"
+    if paper_rule:
+        lines += [
+            "",
+            "Our optimizer (adaptive damping, beyond the paper): converged only when the "
+            "undamped residual passes the stop rule (residual/tol <= 1); 'stalled' when only "
+            "the damped step does (step/tol <= 1). Plan = last simulation when converged, "
+            "else the best.",
+            "",
+            "| Set | simulations | stop | plan error mm | residual/tol | step/tol |",
+            "|---|---|---|---|---|---|",
+        ]
+        for e in sets:
+            lines.append(
+                f"| {e['set']} | {e['iterations']} | {e['stop_reason']} "
+                f"| {e['last_error_mm']:.2f} | {_ratio(e.get('residual_ratio'))} "
+                f"| {_ratio(e.get('step_ratio'))} |"
+            )
+    if any(e.get("robustness") for e in sets):
+        lines += [
+            "",
+            "Robustness of the plans: error mm of the plan's insertion with depth -/+ 0.5 mm, "
+            "yaw -/+ 0.5 deg, pitch -/+ 0.5 deg (same insertion point).",
+            "",
+            "| Set | plan error mm | depth -/+ 0.5 mm | yaw -/+ 0.5 deg | pitch -/+ 0.5 deg |",
+            "|---|---|---|---|---|",
+        ]
+        for e in sets:
+            lines.append(f"| {e['set']} | {e['last_error_mm']:.2f} | {_robust(e)} |")
+    return lines
+
+
+def _nodes(entries: list[dict[str, Any]]) -> str:
+    n = sorted({e["mesh_nodes"] for e in entries if e.get("mesh_nodes")})
+    return ", ".join(map(str, n)) or "?"
+
+
+def table2_markdown(data: dict[str, Any]) -> str:
+    """Table II, ours beside the paper's, at the default and (if run) the paper's resolution."""
+    pr = data.get("paper_resolution")
+    blocks: list[tuple[str, list[dict[str, Any]], list[dict[str, Any]]]] = []
+    if pr is not None and not pr["same_as_default"]:
+        blocks.append(
+            (
+                f"At the paper's resolution ({_nodes(pr['sets'])} nodes; paper: 570)",
+                pr["sets"],
+                pr["paper_rule"],
+            )
+        )
+    label = "At the default resolution"
+    if pr is not None and pr["same_as_default"]:
+        label = "At the default resolution, which is the paper's resolution"
+    blocks.append(
+        (f"{label} ({_nodes(data['sets'])} nodes; paper: 570)", data["sets"], data["paper_rule"])
+    )
+    lines: list[str] = []
+    for title, sets, paper_rule in blocks:
+        if not sets:
+            continue
+        lines += [f"### Table II {title}", "", *_table2_block(sets, paper_rule), ""]
+    return "\n".join(lines)
 
 
 def table3_markdown(data: dict[str, Any]) -> str:
-    """Table III (set 5), ours beside the paper's."""
+    """Table III (set 5), ours beside the paper's, rows in the paper's order."""
+    from needleplan.experiments.yaw_pitch import PAPER_READING
+    from needleplan.needle.pose import direction_from_angles
+
     e = next((s for s in data["sets"] if s["set"] == 5), None)
     if e is None:
         return "Set 5 was not run.\n"
     p = PAPER_TABLE_III
     ip = e["insertion_point"]
-    t = e["targets"]
+    ours_targets = [tuple(t) for t in e["targets"]]
+    rows = []
+    for i, t in enumerate(p["targets"]):  # the paper lists y = 15, 25, 35
+        match = next((o for o in ours_targets if np.allclose(o, t)), None)
+        shown = "-" if match is None else f"({match[0]:.0f}, {match[1]:.0f}, {match[2]:.0f})"
+        rows.append(
+            f"| {('1st', '2nd', '3rd')[i] if i < 3 else f'{i + 1}th'} target location (mm) "
+            f"| {shown} | ({t[0]:.0f}, {t[1]:.0f}, {t[2]:.0f}) |\n"
+        )
+    v = direction_from_angles(e["yaw_deg"], e["pitch_deg"])
+    yaw_p, pitch_p = PAPER_READING.angles(v)
+
+    def pair(a: float, b: float) -> str:
+        return f"({round(a, 2) + 0.0:.2f}, {round(b, 2) + 0.0:.2f})"
+
     return (
         "| Set 5 | ours | paper |\n|---|---|---|\n"
-        + "".join(
-            f"| target {i + 1} (mm) | ({t[i][0]:.0f}, {t[i][1]:.0f}, {t[i][2]:.0f}) "
-            f"| ({p['targets'][2 - i][0]:.0f}, {p['targets'][2 - i][1]:.0f}, "
-            f"{p['targets'][2 - i][2]:.0f}) |\n"
-            for i in range(3)
-        )
+        + "".join(rows)
         + f"| optimized insertion point (mm) | ({ip[0]:.1f}, {ip[1]:.1f}, {ip[2]:.1f}) "
-        f"| (43.1, 70, 25.9) |\n"
+        f"| ({p['insertion_point'][0]}, {p['insertion_point'][1]:.0f}, "
+        f"{p['insertion_point'][2]}) |\n"
         f"| optimized depth (mm) | {e['depth_mm']:.1f} | {p['depth_mm']} |\n"
-        f"| optimized (yaw, pitch) (deg) | ({round(e['yaw_deg'], 2) + 0.0:.2f}, "
-        f"{round(e['pitch_deg'], 2) + 0.0:.2f}) "
-        f"| ({p['yaw_deg']}, {p['pitch_deg']}) |\n"
+        f"| optimized (yaw, pitch) (deg), our convention | {pair(e['yaw_deg'], e['pitch_deg'])} "
+        f"| - |\n"
+        f"| optimized (yaw, pitch) (deg), the reading consistent with the paper | "
+        f"{pair(yaw_p, pitch_p)} | ({p['yaw_deg']}, {p['pitch_deg']}) |\n"
+        "\nOur convention: yaw turns in the horizontal x-y plane toward +x, pitch toward +z. "
+        "The paper does not say; its Table III heading agrees with its own set-5 first error "
+        "(Table II) only read as yaw in the vertical y-z plane toward +z and pitch toward -x "
+        "(`yaw_pitch.md`), so our plan's heading is also given in that reading.\n"
     )
 
 
@@ -269,26 +433,28 @@ def comparison_markdown(data: dict[str, Any]) -> str:
             "",
             "Damping halves the step whenever it reverses direction (docs/physics.md).",
             "",
-            "| Set | undamped: simulations | stop | plan error mm | damped: simulations "
-            "| stop | plan error mm |",
-            "|---|---|---|---|---|---|---|",
+            "| Set | undamped: simulations | stop | plan error mm | residual/tol "
+            "| damped: simulations | stop | plan error mm | residual/tol |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for pr in data["paper_rule"]:
             e = lf.get(pr["set"])
             ours = (
-                f"{e['iterations']} | {e['stop_reason']} | {e['last_error_mm']:.2f}"
+                f"{e['iterations']} | {e['stop_reason']} | {e['last_error_mm']:.2f} "
+                f"| {_ratio(e.get('residual_ratio'))}"
                 if e
-                else "- | - | -"
+                else "- | - | - | -"
             )
             lines.append(
                 f"| {pr['set']} | {pr['n_simulations']} | {pr['stop_reason']} "
-                f"| {pr['last_error_mm']:.2f} | {ours} |"
+                f"| {pr['last_error_mm']:.2f} | {_ratio(pr.get('residual_ratio'))} | {ours} |"
             )
     return "\n".join(lines) + "\n"
 
 
 def write_report(data: dict[str, Any], directory: Path) -> list[Path]:
     """Write reproduce.json, the tables, the comparison and the figures into ``directory``."""
+    from needleplan.experiments.yaw_pitch import markdown as yaw_pitch_markdown
     from needleplan.output.figures import (
         plot_error_history,
         plot_iterations_3d,
@@ -303,6 +469,7 @@ def write_report(data: dict[str, Any], directory: Path) -> list[Path]:
         ("table2.md", table2_markdown(data)),
         ("table3.md", table3_markdown(data)),
         ("comparison.md", comparison_markdown(data)),
+        ("yaw_pitch.md", yaw_pitch_markdown(data)),
     ):
         (directory / name).write_text(text, encoding="utf-8")
         paths.append(directory / name)

@@ -99,9 +99,24 @@ class Reading:
             raise ValueError(f"yaw_plane must be 'x-y' or 'y-z', got {self.yaw_plane!r}")
         return np.asarray(v, dtype=np.float64)
 
+    def angles(self, direction: ArrayLike) -> tuple[float, float]:
+        """(yaw, pitch) in degrees of a direction (3,) into the tissue under this reading."""
+        v = np.asarray(direction, dtype=np.float64)
+        v = v / np.linalg.norm(v)
+        if self.yaw_plane == "x-y":
+            yaw = np.arctan2(self.yaw_sign * v[0], -v[1])
+            pitch = np.arcsin(np.clip(self.pitch_sign * v[2], -1.0, 1.0))
+        else:
+            yaw = np.arcsin(np.clip(self.yaw_sign * v[2], -1.0, 1.0))
+            pitch = np.arctan2(self.pitch_sign * v[0], -v[1])
+        return float(np.degrees(yaw)), float(np.degrees(pitch))
+
 
 #: Our convention (``direction_from_angles``): yaw toward +x in x-y, pitch toward +z.
 OURS = Reading("x-y", 1, 1)
+#: The one reading consistent with the paper's Tables II and III (:func:`check_readings`):
+#: yaw turns in the vertical y-z plane toward +z, pitch in the x-y plane toward -x.
+PAPER_READING = Reading("y-z", 1, -1)
 #: The eight readings: two planes for yaw, two signs each for yaw and pitch.
 READINGS: tuple[Reading, ...] = tuple(
     Reading(plane, ys, ps) for plane in ("x-y", "y-z") for ys in (1, -1) for ps in (1, -1)

@@ -23,6 +23,14 @@ degree for angles), whichever is larger. The scale of the lengths (x_s, z_s, dep
 depth, so the rule does not depend on where the coordinate origin is; that of each angle is its
 own magnitude. A single norm over mixed mm and degrees would be dominated by depth and x_s and
 stop too early. The paper's relative norm change is reported too.
+
+Convergence is judged on the undamped fixed-point residual: the change that the paper's update
+would still make (proposal - simulated parameters), per component, under the rule above. With
+adaptive damping (beyond the paper) the step actually taken is a fraction of it; a small damped
+step alone is not convergence. Each iteration records both (``change`` = the residual,
+``step``), each as a ratio to its tolerance (``residual_ratio``, ``step_ratio``: <= 1 passes);
+when the damped step passes but the residual does not, the optimizer stops with
+``stop_reason = "stalled"`` (not converged, the best simulated pose is the plan).
 """
 
 from __future__ import annotations
@@ -183,8 +191,22 @@ def parameters_converged(
     length in the tissue: independent of where the origin is), angles with ``tolerance_rel``
     times their own magnitude; ``min_step_mm`` and ``min_step_deg`` are floors.
     """
+    return tolerance_ratio(old, new, tolerance_rel, min_step_mm, min_step_deg) <= 1.0
+
+
+def tolerance_ratio(
+    old: Array, new: Array, tolerance_rel: float, min_step_mm: float, min_step_deg: float
+) -> float:
+    """Largest component of ``|new - old|`` divided by its stop-rule tolerance at ``new``.
+
+    The stop rule passes when the ratio is <= 1. A component with zero tolerance gives 0 when
+    it does not change and infinity when it does.
+    """
     scale = _tolerance_scale(new, tolerance_rel, min_step_mm, min_step_deg)
-    return bool(np.all(np.abs(parameter_change(old, new)) <= scale))
+    d = np.abs(parameter_change(old, new))
+    safe = np.where(scale > 0, scale, 1.0)
+    ratio = np.where(scale > 0, d / safe, np.where(d > 0, np.inf, 0.0))
+    return float(ratio.max())
 
 
 @dataclass
@@ -198,9 +220,13 @@ class PlanIteration:
     targets_final : (k, 3) mm, displaced targets
     error_mm : sum of target distances to the inserted segment
     fitted_point, fitted_direction : (3,), the line fitted to the displaced targets
-    next_parameters : (5,) parameters proposed from this simulation
-    change : (5,) next_parameters - parameters
+    next_parameters : (5,) parameters proposed from this simulation by the paper's update
+    change : (5,) next_parameters - parameters: the undamped fixed-point residual
     relative_change : ||change|| / ||next_parameters|| (the paper's criterion)
+    step : (5,) the step taken to the next pose (``change`` times ``damping_weight``)
+    damping_weight : the damping factor w of this step (1: the paper's update)
+    residual_ratio : max over components of |change| / tolerance (the stop rule: <= 1)
+    step_ratio : the same for ``step``
     """
 
     pose: NeedlePose
@@ -212,6 +238,20 @@ class PlanIteration:
     next_parameters: Array
     change: Array
     relative_change: float
+    step: Array
+    damping_weight: float
+    residual_ratio: float
+    step_ratio: float
+
+    @property
+    def residual_converged(self) -> bool:
+        """The paper's update would change every parameter by less than its tolerance."""
+        return self.residual_ratio <= 1.0
+
+    @property
+    def step_converged(self) -> bool:
+        """The (damped) step taken is below the tolerance in every parameter."""
+        return self.step_ratio <= 1.0
 
     def to_dict(self) -> dict[str, object]:
         """JSON-ready record: pose (mm, deg), error, targets, fitted line, parameter change."""
@@ -228,7 +268,13 @@ class PlanIteration:
             "fitted_point": self.fitted_point.tolist(),
             "fitted_direction": self.fitted_direction.tolist(),
             "parameters": dict(zip(PARAMETER_NAMES, self.parameters.tolist(), strict=True)),
-            "change": dict(zip(PARAMETER_NAMES, self.change.tolist(), strict=True)),
+            "residual": dict(zip(PARAMETER_NAMES, self.change.tolist(), strict=True)),
+            "residual_ratio": self.residual_ratio,
+            "residual_converged": self.residual_converged,
+            "step": dict(zip(PARAMETER_NAMES, self.step.tolist(), strict=True)),
+            "step_ratio": self.step_ratio,
+            "step_converged": self.step_converged,
+            "damping_weight": self.damping_weight,
             "relative_change": self.relative_change,
         }
 
@@ -237,11 +283,13 @@ class PlanIteration:
 class PlanResult:
     """Outcome of the optimizer: the full history and the plan.
 
-    ``stop_reason`` is ``"converged"`` (the parameters stopped changing), ``"cycle"`` (the
-    iteration alternates between two poses: the proposal repeats the pose simulated two
-    iterations before, and the last pose the one before that) or ``"iteration limit"``. The
-    plan is the last simulated pose when converged, otherwise the simulated pose with the
-    smallest error.
+    ``stop_reason`` is ``"converged"`` (the undamped residual passes the stop rule: the
+    paper's update would no longer change the parameters), ``"stalled"`` (damped only: the
+    damped step passes the rule but the residual does not), ``"cycle"`` (the iteration
+    alternates between two poses: the next pose repeats the pose simulated two iterations
+    before, and the last pose the one before that) or ``"iteration limit"``. The plan is the
+    last simulated pose when converged, otherwise the simulated pose with the smallest error.
+    ``extra`` holds what callers add (for example ``"robustness"``).
     """
 
     converged: bool
@@ -269,6 +317,22 @@ class PlanResult:
     def errors_mm(self) -> list[float]:
         """Error of each simulation, mm."""
         return [it.error_mm for it in self.iterations]
+
+    def plan_dict(self) -> dict[str, object]:
+        """JSON-ready summary of the plan: pose, error, residual and step of its iteration."""
+        f = self.final
+        return {
+            **f.pose.to_dict(),
+            "error_mm": f.error_mm,
+            "target_errors_mm": f.pose.distance_to_segment(f.targets_final).tolist(),
+            "iteration": self.iterations.index(f) + 1,
+            "residual": dict(zip(PARAMETER_NAMES, f.change.tolist(), strict=True)),
+            "residual_ratio": f.residual_ratio,
+            "residual_converged": f.residual_converged,
+            "step": dict(zip(PARAMETER_NAMES, f.step.tolist(), strict=True)),
+            "step_ratio": f.step_ratio,
+            "step_converged": f.step_converged,
+        }
 
 
 def target_error(pose: NeedlePose, displaced: Array) -> float:
@@ -305,8 +369,9 @@ def optimize_insertion(
     callback : called with each PlanIteration
     damping : adaptive damping (beyond the paper): the next pose is p + w (proposal - p), with
         w = 1 halved (down to 1/16) whenever the step reverses its direction (scaled by the
-        stop-rule tolerances); the stop rule then applies to the damped step. Off, the
-        iteration is exactly the paper's.
+        stop-rule tolerances). Off, the iteration is exactly the paper's. Either way the
+        optimizer has converged only when the undamped residual (proposal - p) passes the stop
+        rule; with damping it stops as ``"stalled"`` when only the damped step does.
 
     Returns
     -------
@@ -315,6 +380,7 @@ def optimize_insertion(
     t0 = np.asarray(targets, dtype=np.float64).reshape(-1, 3)
     if t0.shape[0] < 2:
         raise ValueError("the optimizer needs at least two targets to fit a line")
+    tol = (tolerance_rel, min_step_mm, min_step_deg)
     pose = start or initial_pose(t0, plane)
     history: list[PlanIteration] = []
     converged = False
@@ -328,6 +394,13 @@ def optimize_insertion(
         proposal = pose_from_line(point, direction, displaced, plane)
         nxt = pose_parameters(proposal, plane)
         change = parameter_change(params, nxt)
+        if damping:
+            scale = _tolerance_scale(nxt, *tol)
+            if last_step is not None and float((change / scale) @ (last_step / scale)) < 0:
+                weight = max(weight / 2.0, 1.0 / 16.0)
+            last_step = change
+        step = weight * change if damping else change
+        target = params + step
         it = PlanIteration(
             pose=pose,
             parameters=params,
@@ -338,40 +411,42 @@ def optimize_insertion(
             next_parameters=nxt,
             change=change,
             relative_change=float(np.linalg.norm(change) / max(np.linalg.norm(nxt), 1e-300)),
+            step=step,
+            damping_weight=weight if damping else 1.0,
+            residual_ratio=tolerance_ratio(params, nxt, *tol),
+            step_ratio=tolerance_ratio(params, target, *tol),
         )
         history.append(it)
-        log.debug("iteration %d: error %.3f mm, change %s", k + 1, it.error_mm, change)
+        log.debug(
+            "iteration %d: error %.3f mm, residual/tol %.3g, step/tol %.3g",
+            k + 1,
+            it.error_mm,
+            it.residual_ratio,
+            it.step_ratio,
+        )
         if callback is not None:
             callback(it)
-        if damping:
-            scale = _tolerance_scale(nxt, tolerance_rel, min_step_mm, min_step_deg)
-            if last_step is not None and float((change / scale) @ (last_step / scale)) < 0:
-                weight = max(weight / 2.0, 1.0 / 16.0)
-            step = weight * change
-            last_step = change
-            target = params + step
-            if parameters_converged(params, target, tolerance_rel, min_step_mm, min_step_deg):
-                converged = True
-                reason = "converged"
-                break
-            pose = pose_from_parameters(target, plane)
-            continue
-        if parameters_converged(params, nxt, tolerance_rel, min_step_mm, min_step_deg):
+        if it.residual_converged:
             converged = True
             reason = "converged"
             break
+        if damping and it.step_converged:
+            # damped only (undamped, step == residual): the damped iteration no longer moves
+            # but the paper's update would; typically a jump of the simulated map.
+            reason = "stalled"
+            break
         if len(history) >= 3 and all(
-            parameters_converged(a, b, tolerance_rel, min_step_mm, min_step_deg)
+            parameters_converged(a, b, *tol)
             for a, b in (
-                (history[-2].parameters, nxt),
+                (history[-2].parameters, target),
                 (history[-3].parameters, history[-1].parameters),
             )
         ):
-            # The proposal is the pose simulated two iterations ago, and the last pose the one
+            # The next pose is the pose simulated two iterations ago, and the last pose the one
             # simulated two before it: the fixed-point map jumps
             # (a discrete mesh-adaptation event near the distal target) and the iteration
             # alternates between two poses. More iterations would only repeat them.
             reason = "cycle"
             break
-        pose = proposal
+        pose = pose_from_parameters(target, plane) if damping else proposal
     return PlanResult(converged, history, t0, reason)
