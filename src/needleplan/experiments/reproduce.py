@@ -90,7 +90,7 @@ def second_resolution_tasks(
 ) -> list[Task]:
     """Table II tasks (our method and the paper's rule) of the second resolution.
 
-    None when ``second`` is None or simulates exactly what ``scenario`` does (then its
+    Empty when ``second`` is None or simulates exactly what ``scenario`` does (then its
     Table II is the first one).
     """
     if second is None or _resolution_key(second) == _resolution_key(scenario):
