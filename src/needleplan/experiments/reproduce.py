@@ -234,6 +234,12 @@ def _robust(e: dict[str, Any]) -> str:
     return f"{pair('depth_mm')} | {pair('yaw_deg')} | {pair('pitch_deg')}"
 
 
+def _last_error(e: dict[str, Any]) -> float:
+    """Error of the last simulation of a run (``history`` or ``iterations`` records)."""
+    hist = e.get("history", e.get("iterations"))
+    return float(hist[-1]["error_mm"]) if isinstance(hist, list) and hist else float("nan")
+
+
 def _table2_block(sets: list[dict[str, Any]], paper_rule: list[dict[str, Any]]) -> list[str]:
     """Markdown lines of Table II for one resolution (see :func:`table2_markdown`)."""
     undamped = paper_rule or [
@@ -242,35 +248,37 @@ def _table2_block(sets: list[dict[str, Any]], paper_rule: list[dict[str, Any]]) 
     lines = [
         "The paper's rule (its undamped update; stop when it would change every parameter by "
         "less than the tolerance), the only one whose iteration counts compare with the "
-        "paper's:",
+        "paper's. Plan = the last simulation when converged, else the best one.",
         "",
         "| Set | Iterations (ours) | Iterations (paper) | stop | 1st iteration error mm (ours) "
-        "| (paper) | Last iteration error mm (ours) | (paper) | residual/tol |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| (paper) | last iteration error mm (ours) | plan error mm (ours) "
+        "| Last iteration error mm (paper) | residual/tol |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for e in undamped:
         it, first, last = PAPER_TABLE_II[e["set"]]
         lines.append(
             f"| {e['set']} | {e['n_simulations']} | {it} | {e['stop_reason']} "
-            f"| {e['first_error_mm']:.1f} | {first} | {e['last_error_mm']:.2f} | {last} "
-            f"| {_ratio(e.get('residual_ratio'))} |"
+            f"| {e['first_error_mm']:.1f} | {first} | {_last_error(e):.2f} "
+            f"| {e['last_error_mm']:.2f} | {last} | {_ratio(e.get('residual_ratio'))} |"
         )
     if paper_rule:
         lines += [
             "",
             "Our optimizer (adaptive damping, beyond the paper): converged only when the "
             "undamped residual passes the stop rule (residual/tol <= 1); 'stalled' when only "
-            "the damped step does (step/tol <= 1). Plan = last simulation when converged, "
-            "else the best.",
+            "the damped step does (step/tol <= 1). Both ratios are those of the plan's "
+            "iteration.",
             "",
-            "| Set | simulations | stop | plan error mm | residual/tol | step/tol |",
-            "|---|---|---|---|---|---|",
+            "| Set | simulations | stop | last iteration error mm | plan error mm "
+            "| residual/tol | step/tol |",
+            "|---|---|---|---|---|---|---|",
         ]
         for e in sets:
             lines.append(
                 f"| {e['set']} | {e['iterations']} | {e['stop_reason']} "
-                f"| {e['last_error_mm']:.2f} | {_ratio(e.get('residual_ratio'))} "
-                f"| {_ratio(e.get('step_ratio'))} |"
+                f"| {_last_error(e):.2f} | {e['last_error_mm']:.2f} "
+                f"| {_ratio(e.get('residual_ratio'))} | {_ratio(e.get('step_ratio'))} |"
             )
     if any(e.get("robustness") for e in sets):
         lines += [
@@ -298,14 +306,14 @@ def table2_markdown(data: dict[str, Any]) -> str:
     if pr is not None and not pr["same_as_default"]:
         blocks.append(
             (
-                f"At the paper's resolution ({_nodes(pr['sets'])} nodes; paper: 570)",
+                f"at the paper's resolution ({_nodes(pr['sets'])} nodes; paper: 570)",
                 pr["sets"],
                 pr["paper_rule"],
             )
         )
-    label = "At the default resolution"
+    label = "at the default resolution"
     if pr is not None and pr["same_as_default"]:
-        label = "At the default resolution, which is the paper's resolution"
+        label = "at the default resolution, which is the paper's resolution"
     blocks.append(
         (f"{label} ({_nodes(data['sets'])} nodes; paper: 570)", data["sets"], data["paper_rule"])
     )
@@ -388,7 +396,7 @@ def comparison_markdown(data: dict[str, Any]) -> str:
         "",
         "## (b) Nelder-Mead (scipy) on the same five parameters and objective",
         "",
-        "| Set | paper's method: simulations | error mm | Nelder-Mead: simulations "
+        "| Set | line fit (damped): simulations | error mm | Nelder-Mead: simulations "
         "| best error mm |",
         "|---|---|---|---|---|",
     ]
