@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from needleplan.needle import NeedlePose
-from needleplan.needle.pose import direction_from_angles
+from needleplan.needle.pose import angles_from_direction, direction_from_angles
 from needleplan.planning import (
     FrontPlane,
     depth_to_distal,
@@ -125,6 +125,16 @@ def test_optimizer_on_a_pose_dependent_model_reaches_the_known_fixed_point():
     np.testing.assert_allclose(res.final.pose.direction, v, atol=1e-9)
     errors = res.errors_mm
     assert errors[-1] < errors[0]
+    # the undamped residual in (x_s, z_s) of the map q -> q_b + M (q - q0) is (I - M)(q* - q)
+    for it in res.iterations:
+        q = it.parameters[:2]
+        np.testing.assert_allclose(it.change[:2], (np.eye(2) - M) @ (q_star - q), atol=1e-9)
+        # every fit has the heading of the base line: the residual turns the needle onto it
+        np.testing.assert_allclose(
+            it.change[2:4], np.array(angles_from_direction(v)) - it.parameters[2:4], atol=1e-9
+        )
+        np.testing.assert_allclose(it.step, it.change)
+    assert res.iterations[-1].residual_ratio <= 1.0 < res.iterations[0].residual_ratio
 
 
 def test_optimizer_detects_a_two_cycle_and_plans_the_better_pose():
