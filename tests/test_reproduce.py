@@ -195,3 +195,24 @@ def test_reproduce_tabulates_table_ii_at_two_resolutions():
     assert f"default resolution ({n_main} nodes" in text
     # paper's rule, damped and robustness rows, at each resolution
     assert text.count("| 5 |") == 6 and text.count("Robustness of the plans") == 2
+
+
+def test_reproduce_runs_a_second_resolution_that_simulates_the_same_only_once():
+    from needleplan.experiments.reproduce import run_reproduction, table2_markdown
+
+    main = _tiny(25)
+    data = run_reproduction(
+        main,
+        paper_scenario=main,
+        sets=[9],
+        baseline_sets=[],
+        compare_linear=False,
+        robustness=False,
+        workers=1,
+    )
+    pr = data["paper_resolution"]
+    assert pr["same_as_default"] and pr["sets"] == [] and pr["paper_rule"] == []
+    assert [e["set"] for e in data["sets"]] == [9] and len(data["paper_rule"]) == 1
+    text = table2_markdown(data)
+    assert "default resolution, which is the paper's resolution" in text
+    assert text.count("### Table II") == 1

@@ -11,8 +11,9 @@ Files written (all in one output directory, staged so that a failed run writes n
   ``robustness`` (errors at depth +/- 0.5 mm, yaw and pitch +/- 0.5 deg, or null),
   ``mesh_nodes``, ``history`` (every simulation)),
   ``linear``, ``nelder_mead`` and ``paper_rule`` (the comparisons), ``paper_resolution``
-  (``sets`` and ``paper_rule`` at the paper's resolution, ``same_as_default``, ``scenario``;
-  null when skipped), ``paper`` (the published values), ``wall_time_s``, ``scenario``;
+  (``sets`` and ``paper_rule`` at the paper's resolution, empty when ``same_as_default``
+  (then the top-level ones are those), ``scenario``; null when skipped), ``paper`` (the
+  published values), ``wall_time_s``, ``scenario``;
 - ``table2.md``, ``table3.md``: our Tables II (at both resolutions) and III beside the paper's;
 - ``yaw_pitch.md``: which reading of the paper's yaw and pitch its Tables II and III support;
 - ``comparison.md``: no compensation vs optimized, Nelder-Mead vs the paper's method, linear vs
@@ -189,12 +190,12 @@ def run_reproduction(
     main = _table2_entries(results[: len(tasks)])
     paper_resolution: dict[str, Any] | None = None
     if paper_scenario is not None:
-        same = not second
-        other = main if same else _table2_entries(results[len(tasks) :])
+        # when it simulates the same as ``scenario``, its results are the top-level ones
+        other = _table2_entries(results[len(tasks) :]) if second else None
         paper_resolution = {
-            "same_as_default": same,
-            "sets": other["sets"],
-            "paper_rule": other["paper-rule"],
+            "same_as_default": other is None,
+            "sets": other["sets"] if other else [],
+            "paper_rule": other["paper-rule"] if other else [],
             "scenario": paper_scenario.model_dump(mode="json"),
         }
     return {
