@@ -12,6 +12,7 @@ from needleplan.insertion import InsertionResult, StepRecord, simulate_insertion
 from needleplan.needle.pose import NeedlePose
 from needleplan.needle.validity import check_needle_path
 from needleplan.planning.linefit import FrontPlane, PlanIteration, PlanResult, optimize_insertion
+from needleplan.planning.robustness import plan_robustness
 from needleplan.scenario import Problem, Scenario
 
 
@@ -58,6 +59,7 @@ def plan(
     base_dir: str | Path | None = None,
     callback: Callable[[PlanIteration], None] | None = None,
     progress: Callable[[StepRecord], None] | None = None,
+    robustness: bool = True,
 ) -> tuple[PlanResult, Problem]:
     """Optimize insertion point, heading and depth for the scenario's targets (paper, sec. IV).
 
@@ -65,6 +67,9 @@ def plan(
     so at least two distinct targets are needed (else :class:`ScenarioError`).
     Every pose it proposes is checked like a scenario's (:func:`check_needle_path`): a pose
     whose needle would leave the tissue raises :class:`~needleplan.errors.NeedlePathError`.
+    With ``robustness`` the plan is re-simulated with depth +/- 0.5 mm and yaw, pitch
+    +/- 0.5 deg (six more insertions); the :class:`~needleplan.planning.robustness.Robustness`
+    is in ``result.extra["robustness"]``.
     """
     sc = scenario or Scenario.default()
     distinct = np.unique(np.asarray(sc.targets.points_mm, dtype=np.float64), axis=0)
@@ -95,4 +100,7 @@ def plan(
         callback=callback,
         damping=opt.adaptive_damping,
     )
+    if robustness:
+        final = result.final
+        result.extra["robustness"] = plan_robustness(simulate, final.pose, final.targets_final)
     return result, problem

@@ -56,11 +56,26 @@ class BandConfig(_Model):
     element_size_mm: PositiveFloat = 5.0
 
 
+#: Named resolutions of the phantom: the fields a ``mesh.preset`` sets (over any given value).
+#: "paper": the paper's resolution (Table I: 570 nodes, 2801 tets), reconstructed as the 13 mm
+#: BCC phantom (653 nodes, 2480 tets; 570 nodes free with the bottom face held), uniform.
+MESH_PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {
+        "element_size_mm": 13.0,
+        "refinement": 1.0,
+        "band": None,
+        "axial_element_size_mm": None,
+    }
+}
+
+
 class PhantomMesh(_Model):
     """The built-in block with an ellipsoidal prostate (deterministic BCC mesh).
 
     ``refinement`` divides every element size (the coarse one, the band's and the axial one),
     so ``--set mesh.refinement=2`` re-runs any scenario on a mesh with half the element size.
+    ``preset`` names a resolution (:data:`MESH_PRESETS`); its values replace the resolution
+    fields, so ``--set mesh.preset=paper`` gives the paper's resolution whatever the default.
     """
 
     kind: Literal["phantom"] = "phantom"
@@ -72,6 +87,14 @@ class PhantomMesh(_Model):
     band: BandConfig | None = None
     refinement: Annotated[float, Field(gt=0, le=16, allow_inf_nan=False)] = 1.0
     snap_interface: bool = True
+    preset: Literal["paper"] | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _apply_preset(cls, data: Any) -> Any:
+        if isinstance(data, dict) and data.get("preset") in MESH_PRESETS:
+            data = {**data, **MESH_PRESETS[data["preset"]]}
+        return data
 
     @field_validator("size_mm", "prostate_semi_axes_mm")
     @classmethod
