@@ -18,7 +18,7 @@ Array = NDArray[np.float64]
 
 
 def dose_covering_fraction(doses: ArrayLike, fraction: float) -> float | None:
-    """D_x (Gy): the minimum dose of the hottest ``fraction`` (0..1] of the voxels; None if empty."""
+    """D_x (Gy): minimum dose of the hottest ``fraction`` (0..1] of the voxels; None if empty."""
     d = np.sort(np.asarray(doses, float).ravel())[::-1]
     if d.size == 0:
         return None
