@@ -1,0 +1,102 @@
+"""The generic runner: serial = embedded cluster = real scheduler; resume; dead workers."""
+
+import json
+
+import pytest
+
+import _batch_tasks as bt
+from dask_cluster import SubprocessCluster
+from needleplan.batch import Task, TaskFailedError, run_tasks
+
+
+def make_tasks(ns, sleep_s=0.0):
+    return [Task(f"t{n:02d}", bt.series, {"n": n, "sleep_s": sleep_s}) for n in ns]
+
+
+def expected(n):
+    s = sum(1.0 / (k * k) for k in range(1, 1000 * n + 1))
+    return s
+
+
+def test_serial_run_writes_every_task_and_resumes(tmp_path):
+    bt.CALLS.clear()
+    seen = []
+    res = run_tasks(make_tasks([3, 1, 2]), tmp_path, workers=0, progress=lambda *a: seen.append(a))
+    assert [r["n"] for r in res] == [3, 1, 2]
+    assert [r["sum"] for r in res] == [expected(3), expected(1), expected(2)]
+    assert seen == [(0, 3, None), (1, 3, "t03"), (2, 3, "t01"), (3, 3, "t02")]
+    stored = json.loads((tmp_path / "t01.json").read_text())
+    assert stored["result"] == res[1] and stored["key"] == "t01"
+    # second run: nothing recomputed, same results
+    bt.CALLS.clear()
+    assert run_tasks(make_tasks([3, 1, 2]), tmp_path, workers=0) == res
+    assert bt.CALLS == []
+    # a changed input is recomputed, the others are not
+    tasks = make_tasks([3, 1, 2])
+    tasks[1] = Task("t01", bt.series, {"n": 4, "sleep_s": 0.0})
+    assert run_tasks(tasks, tmp_path, workers=0)[1]["n"] == 4
+    assert bt.CALLS == [4]
+
+
+def test_interrupted_run_resumes_to_the_same_results(tmp_path):
+    ref = run_tasks(make_tasks([1, 2, 3, 4]), tmp_path / "ref", workers=0)
+
+    def stop_after_two(done, total, key):
+        if done == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_tasks(make_tasks([1, 2, 3, 4]), tmp_path / "run", workers=0, progress=stop_after_two)
+    assert sorted(p.name for p in (tmp_path / "run").glob("*.json")) == ["t01.json", "t02.json"]
+    bt.CALLS.clear()
+    assert run_tasks(make_tasks([1, 2, 3, 4]), tmp_path / "run", workers=0) == ref
+    assert bt.CALLS == [3, 4]
+
+
+def test_failures_are_reported_after_the_others_finish(tmp_path):
+    tasks = [*make_tasks([1]), Task("bad", bt.fails, {"n": 7}), *make_tasks([2])]
+    with pytest.raises(TaskFailedError) as info:
+        run_tasks(tasks, tmp_path, workers=0)
+    assert "bad: ValueError: bad input 7" in str(info.value)
+    assert sorted(p.name for p in tmp_path.glob("*.json")) == ["t01.json", "t02.json"]
+    with pytest.raises(ValueError, match="unique"):
+        run_tasks(make_tasks([1, 1]), tmp_path, workers=0)
+    with pytest.raises(ValueError, match="task key"):
+        Task("a/b", bt.series, {})
+
+
+def test_embedded_local_cluster_equals_serial(tmp_path):
+    serial = run_tasks(make_tasks([1, 2, 3]), tmp_path / "s", workers=0)
+    res = run_tasks(make_tasks([1, 2, 3]), tmp_path / "d", workers=2)
+    assert res == serial
+    # the default: sized to the machine
+    assert run_tasks(make_tasks([5, 6]), tmp_path / "default") == run_tasks(
+        make_tasks([5, 6]), tmp_path / "s2", workers=0
+    )
+
+
+@pytest.fixture
+def subprocess_cluster(tmp_path):
+    cluster = SubprocessCluster(tmp_path, n_workers=2)
+    try:
+        yield cluster
+    finally:
+        cluster.close()
+
+
+def test_real_scheduler_and_workers_in_separate_processes(tmp_path, subprocess_cluster):
+    from distributed import Client
+
+    tasks = make_tasks([1, 2, 3, 4, 5, 6], sleep_s=0.2)
+    serial = run_tasks(tasks, tmp_path / "s", workers=0)
+    with Client(subprocess_cluster.address) as c:
+        c.wait_for_workers(2, timeout=60)
+    assert run_tasks(tasks, tmp_path / "d", scheduler=subprocess_cluster.address) == serial
+    # a worker that dies in its task: the scheduler retries the task on another worker
+    # (one marker: only the first attempt of any task kills its worker, one worker survives)
+    marker = str(tmp_path / "marker")
+    dying = [Task(f"d{n}", bt.die_once, {"n": n, "marker": marker}) for n in (1, 2, 3)]
+    res = run_tasks(dying, tmp_path / "dying", scheduler=subprocess_cluster.address)
+    assert [r["square"] for r in res] == [1, 4, 9]
+    assert all(r["pid_differs"] for r in res)  # finished by the surviving worker process
+    assert sum(p.poll() is None for p in subprocess_cluster.workers) == 1
