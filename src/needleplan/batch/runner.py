@@ -140,13 +140,16 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
     n = workers or default_workers()
     env = {f"distributed.nanny.pre-spawn-environ.{v}": "1" for v in _THREAD_VARS}
     with dask.config.set(env):
-        with LocalCluster(
-            n_workers=n,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=None,
-            silence_logs=logging.ERROR,
-        ) as cluster, Client(cluster) as client:
+        with (
+            LocalCluster(
+                n_workers=n,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=None,
+                silence_logs=logging.ERROR,
+            ) as cluster,
+            Client(cluster) as client,
+        ):
             yield client
 
 
