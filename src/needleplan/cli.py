@@ -1,4 +1,4 @@
-"""Command-line interface: ``needleplan simulate | optimize | reproduce | demo | mesh | schema``.
+"""Command-line interface: ``needleplan simulate | optimize | reproduce | implant | demo | ...``.
 
 The only module that prints. Errors of the user's making (bad scenario, bad mesh, solver
 failure) end with a one-paragraph message and exit code 2, never a traceback.
@@ -381,6 +381,69 @@ def demo(
 
 
 @app.command()
+def implant(
+    plan_file: Annotated[Path, typer.Argument(help="Implant plan file (.toml, .yaml, .json).")],
+    out_dir: OutOpt = Path("needleplan-implant"),
+    overrides: SetOpt = None,
+    scheduler: Annotated[
+        str | None,
+        typer.Option(help="Address of a running Dask scheduler (tcp://HOST:PORT)."),
+    ] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option(help="Workers of the embedded Dask cluster (default: cores; 0: serial)."),
+    ] = None,
+    quiet: QuietOpt = False,
+) -> None:
+    """Simulate a whole implant plan: needles on Dask, seed landing, TG-43 dose, DVH, report.
+
+    Finished needle tasks are kept in DIR/tasks: running the same command again resumes.
+    """
+    from needleplan.implant import load_plan, run_implant
+    from needleplan.output.implant_report import write_implant_outputs
+
+    with _user_errors(plan_file):
+        plan = load_plan(plan_file, overrides or [])
+        check_output_directory(out_dir)
+        prog = (
+            None
+            if quiet
+            else Progress(
+                TextColumn("[bold]needle tasks"),
+                BarColumn(),
+                TextColumn("{task.completed:.0f}/{task.total:.0f} {task.fields[info]}"),
+                TimeElapsedColumn(),
+                console=console,
+            )
+        )
+        bar: dict[str, int] = {}
+
+        def progress(done: int, total: int, key: str | None) -> None:
+            if prog is None:
+                return
+            if "id" not in bar:
+                bar["id"] = prog.add_task("tasks", total=total, info="")
+            info = f"(done before: {done})" if key is None else f"last: {key}"
+            prog.update(bar["id"], completed=done, info=info)
+
+        where = scheduler or f"{workers if workers is not None else 'all'} local workers"
+        console.print(f"Implant of {len(plan.needles)} needles on {where} ...")
+        t0 = time.perf_counter()
+        with prog or nullcontext():
+            data, dose = run_implant(
+                plan, out_dir, scheduler=scheduler, workers=workers, progress=progress
+            )
+        write_implant_outputs(data, dose, out_dir)
+    from needleplan.output.implant_report import report_markdown
+
+    out.print(report_markdown(data), markup=False, highlight=False)
+    out.print(
+        f"Wall time {time.perf_counter() - t0:.1f} s. Outputs in {out_dir}/ (implant.json, "
+        "dose.vti, dvh.png, template_errors.png, report.md; tasks/)"
+    )
+
+
+@app.command()
 def validate(
     scenario: Annotated[Path, typer.Argument(help="Scenario file.")], overrides: SetOpt = None
 ) -> None:
@@ -394,10 +457,16 @@ def validate(
 @app.command()
 def schema(
     output: Annotated[Path | None, typer.Option("--output", "-o", help="Write to a file.")] = None,
+    implant_plan: Annotated[
+        bool, typer.Option("--implant", help="The schema of implant plan files instead.")
+    ] = False,
 ) -> None:
     """Print (or write) the JSON schema of scenario files, for editors."""
     from needleplan.output.jsonio import write_json
     from needleplan.scenario import json_schema
+
+    if implant_plan:
+        from needleplan.implant import plan_json_schema as json_schema
 
     if output is None:
         out.print_json(json.dumps(json_schema()))
