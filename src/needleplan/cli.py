@@ -326,10 +326,15 @@ def reproduce(
                 console=console,
             )
         )
-        rows: dict[tuple[int, str], int] = {}
+        rows: dict = {}
 
         def report(msg: dict) -> None:
             if prog is None:
+                return
+            if "task" in msg:  # a task finished on a worker
+                if "all" not in rows:
+                    rows["all"] = prog.add_task("tasks", total=msg["total"], info="")
+                prog.update(rows["all"], completed=msg["done"], info=f"last: {msg['task']}")
                 return
             key = (msg["set"], msg["method"])
             if key not in rows:

@@ -128,7 +128,8 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
     """A ``distributed.Client``: to ``scheduler`` if given, else on an embedded LocalCluster.
 
     The embedded cluster has ``workers`` (default: the CPUs available) worker processes with one
-    thread each, spawned with one BLAS/OpenMP thread, and no dashboard.
+    thread each, spawned with one BLAS/OpenMP thread, listening on 127.0.0.1 only, and no
+    dashboard.
     """
     import dask
     from distributed import Client, LocalCluster
@@ -145,7 +146,9 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
                 n_workers=n,
                 threads_per_worker=1,
                 processes=True,
+                host="127.0.0.1",
                 dashboard_address=None,
+                scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},  # its HTTP server
                 silence_logs=logging.ERROR,
             ) as cluster,
             Client(cluster) as client,
@@ -155,7 +158,7 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
 
 def run_tasks(
     tasks: Sequence[Task],
-    directory: str | os.PathLike[str],
+    directory: str | os.PathLike[str] | None,
     *,
     scheduler: str | None = None,
     workers: int | None = None,
@@ -167,7 +170,8 @@ def run_tasks(
     Parameters
     ----------
     tasks : sequence of Task, keys unique
-    directory : where each finished task is written as ``<key>.json`` (created)
+    directory : where each finished task is written as ``<key>.json`` (created); None keeps
+        nothing on disk (no resume)
     scheduler : address of an existing Dask scheduler (``tcp://host:port``); default: embedded
     workers : workers of the embedded cluster (default: the CPUs available); 0 runs serially in
         this process without Dask
@@ -184,13 +188,14 @@ def run_tasks(
     if len(set(keys)) != len(keys):
         dup = sorted({k for k in keys if keys.count(k) > 1})
         raise ValueError(f"task keys must be unique, repeated: {dup}")
-    out_dir = Path(directory)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = Path(directory) if directory is not None else None
     results: dict[str, Any] = {}
-    for t in tasks:
-        stored = load_finished(t, out_dir)
-        if stored is not None:
-            results[t.key] = stored
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for t in tasks:
+            stored = load_finished(t, out_dir)
+            if stored is not None:
+                results[t.key] = stored
     todo = [t for t in tasks if t.key not in results]
     total = len(tasks)
     if progress is not None:
@@ -199,7 +204,8 @@ def run_tasks(
     failures: dict[str, str] = {}
 
     def finished(task: Task, result: Any) -> None:
-        _store(task, out_dir, result)
+        if out_dir is not None:
+            _store(task, out_dir, result)
         results[task.key] = result
         if progress is not None:
             progress(len(results), total, task.key)
@@ -218,9 +224,9 @@ def run_tasks(
             _run_on_dask(c, todo, finished, failures)
     if failures:
         lines = "\n".join(f"  {k}: {v}" for k, v in failures.items())
+        kept = f" (finished ones are kept in {out_dir})" if out_dir is not None else ""
         raise TaskFailedError(
-            f"{len(failures)} of {total} tasks failed (finished ones are kept in {out_dir}):\n"
-            + lines,
+            f"{len(failures)} of {total} tasks failed{kept}:\n" + lines,
             failures,
         )
     return [results[k] for k in keys]

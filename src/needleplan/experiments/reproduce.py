@@ -19,18 +19,15 @@ Files written (all in one output directory, staged so that a failed run writes n
 
 from __future__ import annotations
 
-import multiprocessing as mp
-import os
-import queue as queue_mod
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
-from functools import partial
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from needleplan.batch import default_workers
 from needleplan.experiments.paper import (
     PAPER_TABLE_II,
     PAPER_TABLE_III,
@@ -44,8 +41,9 @@ from needleplan.scenario import Scenario
 Progress = Callable[[dict[str, Any]], None]
 
 
-def _worker(task: Task, q: Any) -> dict[str, Any]:
-    return run_task(task, report=q.put if q is not None else None)
+def _run_task_data(task: dict[str, Any]) -> dict[str, Any]:
+    """One task from its JSON data (a runner task, picklable by reference)."""
+    return run_task(Task(**task))
 
 
 def build_tasks(
@@ -69,28 +67,24 @@ def build_tasks(
 def run_tasks(
     tasks: Sequence[Task], workers: int | None = None, progress: Progress | None = None
 ) -> list[dict[str, Any]]:
-    """Run tasks in a process pool (one BLAS thread each); ``progress`` gets worker messages."""
-    n = max(1, min(workers or os.cpu_count() or 1, len(tasks)))
+    """Run tasks on the generic runner (Dask, one BLAS thread each; ``workers=1``: serially).
+
+    ``progress`` gets ``{"done": k, "total": n, "task": key}`` after every task, and serially
+    also the optimizer's messages (``iteration`` or ``evaluation``).
+    """
+    from needleplan.batch import Task as RunnerTask
+    from needleplan.batch import run_tasks as run_generic
+
+    n = max(1, min(workers or default_workers(), len(tasks)))
     if n == 1:
         return [run_task(t, report=progress) for t in tasks]
-    ctx = mp.get_context("spawn")
-    with ctx.Manager() as manager:
-        q = manager.Queue()
-        with ProcessPoolExecutor(max_workers=n, mp_context=ctx) as pool:
-            futures = [pool.submit(partial(_worker, q=q), t) for t in tasks]
-            while True:
-                done = all(f.done() for f in futures)
-                try:
-                    while True:
-                        msg = q.get_nowait()
-                        if progress is not None:
-                            progress(msg)
-                except queue_mod.Empty:
-                    pass
-                if done:
-                    break
-                time.sleep(0.2)
-            return [f.result() for f in futures]
+    jobs = [RunnerTask(f"set{t.set_id}-{t.method}", _run_task_data, asdict(t)) for t in tasks]
+
+    def on_task(done: int, total: int, key: str | None) -> None:
+        if progress is not None and key is not None:
+            progress({"done": done, "total": total, "task": key})
+
+    return run_generic(jobs, None, workers=n, progress=on_task)
 
 
 def run_reproduction(
@@ -149,7 +143,7 @@ def run_reproduction(
             "table3": PAPER_TABLE_III,
         },
         "wall_time_s": time.perf_counter() - t0,
-        "workers": max(1, min(workers or os.cpu_count() or 1, len(tasks))),
+        "workers": max(1, min(workers or default_workers(), len(tasks))),
         "scenario": sc.model_dump(mode="json"),
     }
 
