@@ -61,6 +61,8 @@ def test_plan_validation_names_the_field(tmp_path):
     )
     np.testing.assert_allclose(ok.planned_seeds(0), [[40, 40, 30], [40, 30, 30]])
     assert ok.scenario.mesh.element_size_mm == 18 and ok.prescription_Gy == 145
+    with pytest.raises(PlanError, match=r"needles.0.hole_mm: \[95.0, 30.0\] is outside the front"):
+        load_plan(bad, ["needles.0.hole_mm=[95, 30]", "needles.1.seed_depths_mm=[30, 40]"])
     with pytest.raises(PlanError, match="not an index"):
         load_plan(bad, ["needles.7.hole_mm=[40, 30]"])
 
@@ -226,6 +228,8 @@ def test_cli_writes_every_output(tmp_path):
     )
     assert r.exit_code == 2 and "needles.0.hole_mm" in r.output
     assert len(build_tasks(load_plan(SMALL))) == 4
+    r = CliRunner().invoke(app, ["schema", "--implant"])
+    assert r.exit_code == 0 and "needles" in json.loads(r.output)["properties"]
 
 
 def test_vti_round_trip_in_vtk_order(tmp_path):

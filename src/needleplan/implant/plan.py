@@ -159,6 +159,13 @@ class ImplantPlan(_Model):
                 )
         if self.scenario.mesh.kind == "phantom":
             size = np.asarray(self.scenario.mesh.size_mm)
+            for k, n in enumerate(self.needles):
+                x, z = n.hole_mm
+                if not (0 < x < size[0] and 0 < z < size[2]):
+                    problems.append(
+                        f"needles.{k}.hole_mm: {n.hole_mm} is outside the front face "
+                        f"(0 < x < {size[0]:g}, 0 < z < {size[2]:g} mm)"
+                    )
             for k in range(len(self.needles)):
                 seeds = self.planned_seeds(k)
                 bad = np.flatnonzero(np.any((seeds <= 0) | (seeds >= size), axis=1))
