@@ -1,7 +1,7 @@
 """The paper's experiment: nine target sets (Fig. 5), Tables II and III, and comparisons.
 
-Each task (one target set with one method) is a pure function of picklable inputs, run in a
-process pool with one BLAS thread per worker. Methods:
+Each task (one target set with one method) is a pure function of picklable inputs, run by the
+generic runner (:mod:`needleplan.batch`, Dask) with one BLAS thread per worker. Methods:
 
 - ``linefit``: the paper's optimizer on the neo-Hookean tissue (Tables II and III), with our
   adaptive damping when the scenario asks for it (the default);
