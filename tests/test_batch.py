@@ -68,11 +68,7 @@ def test_failures_are_reported_after_the_others_finish(tmp_path):
 def test_embedded_local_cluster_equals_serial(tmp_path):
     serial = run_tasks(make_tasks([1, 2, 3]), tmp_path / "s", workers=0)
     res = run_tasks(make_tasks([1, 2, 3]), tmp_path / "d", workers=2)
-    assert res == serial
-    # the default: sized to the machine
-    assert run_tasks(make_tasks([5, 6]), tmp_path / "default") == run_tasks(
-        make_tasks([5, 6]), tmp_path / "s2", workers=0
-    )
+    assert res == serial  # (the default size, one worker per CPU: tests/test_implant.py)
 
 
 @pytest.fixture

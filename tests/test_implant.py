@@ -19,7 +19,7 @@ SMALL = Path(__file__).parent / "data" / "implant_small.toml"
 
 
 def strip(data):
-    """implant.json data without nothing that may legitimately differ (none today)."""
+    """implant.json data as JSON text would hold it (everything must agree)."""
     return json.loads(json.dumps(data))
 
 
@@ -227,6 +227,23 @@ def test_cli_writes_every_output(tmp_path):
         app, ["implant", str(SMALL), "--out", str(tmp_path), "--set", "needles.0.hole_mm=[1,2]"]
     )
     assert r.exit_code == 2 and "needles.0.hole_mm" in r.output
+    # the same command again resumes: every task is read back, same implant.json
+    before = (tmp_path / "implant.json").read_text()
+    r = CliRunner().invoke(
+        app,
+        [
+            "implant",
+            str(SMALL),
+            "--out",
+            str(tmp_path),
+            "--workers",
+            "0",
+            "--set",
+            "dose.grid_mm=5",
+        ],
+    )
+    assert r.exit_code == 0 and "(done before: 4)" in r.output
+    assert (tmp_path / "implant.json").read_text() == before
     assert len(build_tasks(load_plan(SMALL))) == 4
     r = CliRunner().invoke(app, ["schema", "--implant"])
     assert r.exit_code == 0 and "needles" in json.loads(r.output)["properties"]

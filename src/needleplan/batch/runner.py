@@ -170,8 +170,8 @@ def run_tasks(
     Parameters
     ----------
     tasks : sequence of Task, keys unique
-    directory : where each finished task is written as ``<key>.json`` (created); None keeps
-        nothing on disk (no resume)
+    directory : where each finished task is written as ``<key>.json`` (created with the first
+        result); None keeps nothing on disk (no resume)
     scheduler : address of an existing Dask scheduler (``tcp://host:port``); default: embedded
     workers : workers of the embedded cluster (default: the CPUs available); 0 runs serially in
         this process without Dask
@@ -190,8 +190,7 @@ def run_tasks(
         raise ValueError(f"task keys must be unique, repeated: {dup}")
     out_dir = Path(directory) if directory is not None else None
     results: dict[str, Any] = {}
-    if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
+    if out_dir is not None:  # created with the first result, not before
         for t in tasks:
             stored = load_finished(t, out_dir)
             if stored is not None:
