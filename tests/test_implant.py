@@ -259,3 +259,54 @@ def test_vti_round_trip_in_vtk_order(tmp_path):
     assert back["origin_mm"] == (1.0, 2.0, 3.0) and back["spacing_mm"] == 0.5
     flat = back["arrays"]["a"].ravel(order="F")
     assert flat[:4].tolist() == [0.0, 1.0, 2.0, 10.0]  # x varies fastest
+
+
+def test_yaml_plan_with_scenario_file_and_explicit_seed_points(tmp_path, small_plan):
+    import yaml
+
+    (tmp_path / "tissue.toml").write_text(
+        '[mesh]\nkind = "phantom"\nelement_size_mm = 18\n[simulation]\nstep_mm = 10\n'
+    )
+    seeds = small_plan.planned_seeds(1).tolist()
+    (tmp_path / "plan.yaml").write_text(
+        yaml.safe_dump(
+            {
+                "scenario": "tissue.toml",
+                "seeds": {"air_kerma_strength_U": 0.4},
+                "needles": [
+                    {"hole_mm": [55, 25], "seeds_mm": seeds, "air_kerma_strength_U": 0.6},
+                    {"hole_mm": [35, 30], "seed_depths_mm": [35, 45]},
+                ],
+            }
+        )
+    )
+    plan = load_plan(tmp_path / "plan.yaml")
+    assert plan.scenario.mesh.element_size_mm == 18 and plan.scenario.simulation.step_mm == 10
+    np.testing.assert_allclose(plan.planned_seeds(0), seeds)
+    assert plan.strength_U(0) == 0.6 and plan.strength_U(1) == 0.4
+    np.testing.assert_allclose(plan.planned_seeds(1), [[35, 35, 30], [35, 25, 30]])
+    (tmp_path / "both.yaml").write_text(
+        yaml.safe_dump(
+            {"needles": [{"hole_mm": [55, 25], "seeds_mm": seeds, "seed_depths_mm": [30, 40]}]}
+        )
+    )
+    with pytest.raises(PlanError, match="exactly one of seed_depths_mm and seeds_mm"):
+        load_plan(tmp_path / "both.yaml")
+
+
+def test_dose_scales_with_each_needles_strength(small_plan):
+    from needleplan.implant.run import compute_dose
+
+    raw = small_plan.model_dump(mode="json")
+    raw["dose"]["grid_mm"] = 6.0
+    a = ImplantPlan.model_validate(raw)
+    raw["needles"][1]["air_kerma_strength_U"] = 3 * a.strength_U(1)
+    b = ImplantPlan.model_validate(raw)
+    axis = [np.array([0.0, -1.0, 0.0])]
+    one = {"c": ([a.planned_seeds(0), a.planned_seeds(1)], axis * 2)}
+    only0 = {"c": ([a.planned_seeds(0), np.zeros((0, 3))], axis * 2)}
+    only1 = {"c": ([np.zeros((0, 3)), a.planned_seeds(1)], axis * 2)}
+    d0 = compute_dose(a, only0).doses["c"]
+    d1 = compute_dose(a, only1).doses["c"]
+    np.testing.assert_allclose(compute_dose(a, one).doses["c"], d0 + d1, rtol=1e-12)
+    np.testing.assert_allclose(compute_dose(b, one).doses["c"], d0 + 3 * d1, rtol=1e-12)
