@@ -11,7 +11,7 @@ import pytest
 
 from dask_cluster import SubprocessCluster
 from needleplan.implant import build_tasks, load_plan, run_implant
-from needleplan.implant.deposition import NOT_COMPUTED, needle_task, rest_positions
+from needleplan.implant.deposition import needle_task, rest_positions
 from needleplan.implant.plan import ImplantPlan, PlanError
 from needleplan.output.vti import read_vti, write_vti
 
@@ -120,11 +120,17 @@ def test_serial_results_are_consistent(small_plan, serial):
         "uncompensated_withdrawal",
         "compensated_withdrawal",
     }
-    assert data["dose"]["uncompensated_withdrawal"] is None
-    assert data["not_computed"]["compensated_withdrawal"] == NOT_COMPUTED
+    # mode (b), seeds released on withdrawal, is computed
+    assert data["not_computed"] == {}
+    assert data["dose"]["uncompensated_withdrawal"]["D90_Gy"] > 0
     n0 = data["needles"][0]
-    assert n0["uncompensated_withdrawal"] is None and n0["hole_mm"] == [35.0, 30.0]
-    for mode in ("uncompensated_full_insertion", "compensated_full_insertion"):
+    assert n0["hole_mm"] == [35.0, 30.0]
+    assert (
+        data["seed_errors"]["compensated_withdrawal"]["max_mm"]
+        < data["seed_errors"]["uncompensated_withdrawal"]["max_mm"]
+    )
+    modes = ("uncompensated_full_insertion", "compensated_full_insertion")
+    for mode in (*modes, "uncompensated_withdrawal", "compensated_withdrawal"):
         e = np.linalg.norm(np.subtract(n0[mode]["seeds_landed_mm"], n0["seeds_planned_mm"]), axis=1)
         np.testing.assert_allclose(n0[mode]["seed_errors_mm"], e)
     # the optimizer lands the seeds much closer than the straight needle
@@ -154,7 +160,11 @@ def test_interrupted_run_resumes_to_the_same_results(small_plan, serial, tmp_pat
     assert len(list((tmp_path / "tasks").glob("*.json"))) == 2
     seen = []
     data, _ = run_implant(small_plan, tmp_path, workers=0, progress=lambda *a: seen.append(a))
-    assert seen[0] == (2, 4, None) and len(seen) == 3
+    from needleplan.implant.run import build_tasks
+
+    n = len(build_tasks(small_plan))  # 2 needles x 4 modes (a: compensated or not; b: the same)
+    assert n == 8
+    assert seen[0] == (2, n, None) and len(seen) == n - 1
     assert strip(data) == strip(serial[0])
 
 

@@ -72,3 +72,22 @@ def test_release_depth_outside_the_needle_is_refused(problem):
 
     with pytest.raises(InsertionError, match="release depths"):
         simulate_withdrawal(problem.tissue, problem.pose, problem.law, [45.0], settings=settings())
+
+
+def test_release_optimizer_reaches_the_fixed_point_of_an_affine_landing_map():
+    """Seeds land shifted by a depth-dependent offset: the iteration finds the exact aims."""
+    from needleplan.planning.linefit import FrontPlane
+    from needleplan.planning.release import optimize_release
+
+    plane = FrontPlane.y_plane(70.0)
+    planned = np.array([[45.0, 35.0, 30.0], [45.0, 25.0, 30.0], [45.0, 15.0, 30.0]])
+
+    def land(pose, depths):
+        released = pose.insertion_point + np.outer(depths, pose.direction)
+        # the tissue carries each seed 10 % of its depth deeper and 1 mm up
+        return released + 0.1 * np.outer(depths, pose.direction) + np.array([0.0, 0.0, 1.0])
+
+    plan = optimize_release(land, planned, plane, tolerance_mm=1e-6, max_iterations=30)
+    assert plan.converged
+    np.testing.assert_allclose(plan.best.landed, planned, atol=1e-6)
+    assert plan.iterations[0].errors_mm.max() > 1.0

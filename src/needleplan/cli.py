@@ -670,9 +670,9 @@ def implant(
         t0 = time.perf_counter()
         with prog or nullcontext():
             data, dose = run_implant(
-                plan, out_dir, scheduler=scheduler, workers=workers, progress=progress
+                plan, Path(out_dir), scheduler=scheduler, workers=workers, progress=progress
             )
-        write_implant_outputs(data, dose, out_dir)
+        write_implant_outputs(data, dose, Path(out_dir))
     from needleplan.output.implant_report import report_markdown
 
     out.print(report_markdown(data), markup=False, highlight=False)

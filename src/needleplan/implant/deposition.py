@@ -10,8 +10,12 @@ point is located in the deformed mesh and mapped back with its barycentric coord
 that passes exactly through the displaced seed positions therefore lands every seed where it was
 planned. [choice] The seed keeps the needle's direction as its axis.
 
-Mode (b) ("withdrawal", seeds released at the retracting tip) needs a withdrawal simulation;
-until :mod:`needleplan.insertion` provides one, its results are reported as not computed.
+Mode (b) ("withdrawal"): the needle is withdrawn in quasi-static steps and each seed is released
+at the retracting tip when the tip reaches the seed's depth along the needle
+(:func:`needleplan.withdrawal.simulate_withdrawal`); the seed rests at the reference position of
+the tissue that was at the tip then. Uncompensated: the needle along the planned line, seeds
+released at their planned depths. Compensated: :func:`needleplan.planning.release.optimize_release`
+moves the aim points by the landing error until the seeds land as planned.
 
 Needles are independent: each is inserted and withdrawn with the hyperelastic tissue returning
 to its rest state afterwards (history-free: no damage, plasticity or seed interaction is
@@ -51,10 +55,54 @@ def withdrawal_available() -> bool:
 
 
 def withdrawal_note() -> str:
-    """Why mode (b) is not in the results."""
-    if withdrawal_available():
-        return "not computed: a withdrawal simulation exists but implant plans do not use it yet"
-    return NOT_COMPUTED
+    """Why mode (b) is not in the results (empty when it is)."""
+    return "" if withdrawal_available() else NOT_COMPUTED
+
+
+def withdrawal_task(spec: dict[str, Any]) -> dict[str, Any]:
+    """One needle in mode (b): seeds released on withdrawal, uncompensated or compensated.
+
+    ``spec`` as :func:`needle_task` with ``mode`` "uncompensated_withdrawal" or
+    "compensated_withdrawal". Returns (JSON-ready) ``pose``, ``release_depths_mm``,
+    ``seeds_released_mm``, ``seeds_landed_mm``, ``seed_errors_mm``, ``simulations`` and, when
+    compensated, ``converged`` and ``errors_max_mm`` (per simulation).
+    """
+    from needleplan.planning.release import needle_through, optimize_release
+    from needleplan.withdrawal import simulate_withdrawal
+
+    problem = _problem(json.dumps(spec["scenario"], sort_keys=True))
+    seeds = np.asarray(spec["seeds_mm"], np.float64)
+    runs: list[Any] = []
+
+    def land(pose: NeedlePose, depths: Array) -> Array:
+        runs.append(
+            simulate_withdrawal(
+                problem.tissue, pose, problem.law, depths, settings=problem.settings
+            )
+        )
+        return runs[-1].seeds_landed_mm
+
+    plane = FrontPlane.y_plane(float(spec["front_y_mm"]))
+    straight = planned_line_pose(spec["hole_mm"], seeds)
+    start = (straight, np.clip((seeds - straight.insertion_point) @ straight.direction, 1e-3, None))
+    if spec["mode"] == "uncompensated_withdrawal":
+        plan = optimize_release(land, seeds, plane, max_iterations=1, start=start)
+    elif spec["mode"] == "compensated_withdrawal":
+        plan = optimize_release(land, seeds, plane, start=needle_through(seeds, plane))
+    else:
+        raise ValueError(f"unknown mode {spec['mode']!r}")
+    best = plan.best
+    res = runs[plan.iterations.index(best)]
+    return {
+        "pose": best.pose.to_dict(),
+        "release_depths_mm": best.release_depths_mm.tolist(),
+        "seeds_released_mm": res.seeds_released_mm.tolist(),
+        "seeds_landed_mm": best.landed.tolist(),
+        "seed_errors_mm": best.errors_mm.tolist(),
+        "simulations": len(plan.iterations),
+        "converged": plan.converged,
+        "errors_max_mm": [float(it.errors_mm.max()) for it in plan.iterations],
+    }
 
 
 def rest_positions(result: InsertionResult, tets: NDArray[np.int64], points: ArrayLike) -> Array:

@@ -26,7 +26,9 @@ from needleplan.implant.deposition import (
     FULL_INSERTION_MODES,
     WITHDRAWAL_MODES,
     needle_task,
+    withdrawal_available,
     withdrawal_note,
+    withdrawal_task,
 )
 from needleplan.implant.plan import ImplantPlan
 
@@ -51,6 +53,17 @@ def build_tasks(plan: ImplantPlan) -> list[Task]:
                 "mode": mode,
             }
             tasks.append(Task(f"needle{k:03d}-{mode}", needle_task, spec))
+    if withdrawal_available():
+        for mode in ("compensated_withdrawal", "uncompensated_withdrawal"):
+            for k in range(len(plan.needles)):
+                spec = {
+                    "scenario": sc,
+                    "hole_mm": plan.hole_point(k).tolist(),
+                    "seeds_mm": plan.planned_seeds(k).tolist(),
+                    "front_y_mm": plan.front_y_mm,
+                    "mode": mode,
+                }
+                tasks.append(Task(f"needle{k:03d}-{mode}", withdrawal_task, spec))
     return tasks
 
 
@@ -110,9 +123,13 @@ def summarize(
     n = len(plan.needles)
     by_mode = {
         "compensated_full_insertion": results[:n],
-        "uncompensated_full_insertion": results[n:],
+        "uncompensated_full_insertion": results[n : 2 * n],
     }
+    if len(results) >= 4 * n:
+        by_mode["compensated_withdrawal"] = results[2 * n : 3 * n]
+        by_mode["uncompensated_withdrawal"] = results[3 * n : 4 * n]
     note = withdrawal_note()
+    done_modes = [m for m in (*FULL_INSERTION_MODES, *WITHDRAWAL_MODES) if m in by_mode]
     planned_axis = np.array([0.0, -1.0, 0.0])
     seeds: dict[str, tuple[list, list]] = {
         "planned": ([plan.planned_seeds(k) for k in range(n)], [planned_axis] * n)
@@ -148,13 +165,11 @@ def summarize(
             "air_kerma_strength_U": plan.strength_U(k),
             "seed_model": plan.seed_model_name(k),
         }
-        for mode in FULL_INSERTION_MODES:
-            entry[mode] = by_mode[mode][k]
-        for mode in WITHDRAWAL_MODES:
-            entry[mode] = None
+        for mode in (*FULL_INSERTION_MODES, *WITHDRAWAL_MODES):
+            entry[mode] = by_mode[mode][k] if mode in by_mode else None
         needles.append(entry)
     errors = {}
-    for mode in FULL_INSERTION_MODES:
+    for mode in done_modes:
         e = np.concatenate([r["seed_errors_mm"] for r in by_mode[mode]])
         errors[mode] = {
             "mean_mm": float(e.mean()),
@@ -162,7 +177,7 @@ def summarize(
             "rms_mm": float(np.sqrt((e**2).mean())),
         }
     for mode in WITHDRAWAL_MODES:
-        errors[mode] = None
+        errors.setdefault(mode, None)
     model = seed_model(plan.seed_model_name(0))
     volumes = {k: float(v.sum() * vox / 1000.0) for k, v in dose.masks.items()}
     data = {
@@ -180,7 +195,7 @@ def summarize(
         "needles": needles,
         "dose": metrics,
         "seed_errors": errors,
-        "not_computed": {mode: note for mode in WITHDRAWAL_MODES},
+        "not_computed": {mode: note for mode in WITHDRAWAL_MODES if mode not in by_mode},
         "structures_cc": {k: volumes.get(k) for k in ("prostate", "urethra", "rectum")},
         "grid": {
             "origin_mm": list(dose.grid.origin_mm),
