@@ -179,7 +179,16 @@ def report_markdown(data: dict[str, Any]) -> str:
             f"| ({_fmt(p['insertion_point'][0], 2)}, {_fmt(p['insertion_point'][2], 2)}) "
             f"| ({_fmt(p['yaw_deg'], 2)}, {_fmt(p['pitch_deg'], 2)}) |"
         )
-    lines += ["", "Withdrawal modes: " + next(iter(data["not_computed"].values())) + ".", ""]
+    if data["not_computed"]:
+        lines += ["", "Withdrawal modes: " + next(iter(data["not_computed"].values())) + ".", ""]
+    else:
+        lines += [
+            "",
+            "Withdrawal modes: seeds released at the retracting tip as it reaches each seed's "
+            "depth; compensated by moving the aim points by the landing error "
+            "(needleplan.planning.release).",
+            "",
+        ]
     return "\n".join(lines)
 
 
