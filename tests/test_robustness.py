@@ -431,7 +431,7 @@ def test_memory_estimate_bounds_a_measured_insertion():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     n, m, steps, peak = json.loads(out.stdout)
-    estimate = estimate_memory_bytes(n, m, steps, keep_frames=True)
+    estimate = estimate_memory_bytes(n, m, steps, keep_frames=True, element="nodal_volume_tet")
     assert peak <= estimate <= 3 * peak  # conservative, and not absurdly so
 
 

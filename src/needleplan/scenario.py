@@ -499,6 +499,7 @@ class Scenario(_Model):
                 len(self.targets.points_mm),
                 lim,
                 keep_frames=self.output.time_series,
+                element=self.material.element,
             )
 
     def build(

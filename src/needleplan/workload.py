@@ -148,11 +148,23 @@ def step_count(depth_mm: float, step_mm: float) -> float:
     return max(1.0, math.ceil(ratio - 1e-9)) if math.isfinite(ratio) else math.inf
 
 
+#: Fill of the factorization relative to plain linear tets, by element: the nodal-volume tet
+#: couples two rings of neighbours (about 4x the nonzeros, 2-3x the factor's fill, measured).
+ELEMENT_FILL = {"linear_tet": 1.0, "nodal_volume_tet": 3.0}
+
+
 def estimate_memory_bytes(
-    n_nodes: float, n_elements: float, steps: float = 0.0, keep_frames: bool = False
+    n_nodes: float,
+    n_elements: float,
+    steps: float = 0.0,
+    keep_frames: bool = False,
+    element: str = "linear_tet",
 ) -> float:
     """Estimated peak memory (bytes) of one insertion (see the module docstring)."""
-    total = _BASE_BYTES + _BYTES_PER_ELEMENT * n_elements + _FILL_BYTES_PER_NODE2 * n_nodes**2
+    fill = ELEMENT_FILL.get(element, max(ELEMENT_FILL.values()))
+    total = (
+        _BASE_BYTES + _BYTES_PER_ELEMENT * n_elements + fill * _FILL_BYTES_PER_NODE2 * n_nodes**2
+    )
     if keep_frames:
         total += (steps + 1) * (56.0 * n_nodes + 72.0 * n_elements)
     return total
@@ -223,6 +235,7 @@ def check_run(
     limits: Limits,
     *,
     keep_frames: bool = False,
+    element: str = "linear_tet",
 ) -> None:
     """Refuse an insertion with too many steps or targets, or one whose frames do not fit."""
     steps = step_count(depth_mm, step_mm)
@@ -241,7 +254,7 @@ def check_run(
             fields=("targets.points_mm",),
             limit="max_targets",
         )
-    need = estimate_memory_bytes(n_nodes, n_elements, steps, keep_frames)
+    need = estimate_memory_bytes(n_nodes, n_elements, steps, keep_frames, element)
     if need > limits.memory_bytes():
         frames = " and keeping every step for the time series" if keep_frames else ""
         raise WorkLimitError(
