@@ -255,7 +255,7 @@ def test_cli_writes_every_output(tmp_path):
     # 2 needles x 4 modes (full insertion and withdrawal, each compensated or not)
     assert r.exit_code == 0 and "(done before: 8)" in r.output
     assert (tmp_path / "implant.json").read_text() == before
-    assert len(build_tasks(load_plan(SMALL))) == 4
+    assert len(build_tasks(load_plan(SMALL))) == 8
     r = CliRunner().invoke(app, ["schema", "--implant"])
     assert r.exit_code == 0 and "needles" in json.loads(r.output)["properties"]
 
