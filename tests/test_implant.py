@@ -321,3 +321,16 @@ def test_dose_scales_with_each_needles_strength(small_plan):
     d1 = compute_dose(a, only1).doses["c"]
     np.testing.assert_allclose(compute_dose(a, one).doses["c"], d0 + d1, rtol=1e-12)
     np.testing.assert_allclose(compute_dose(b, one).doses["c"], d0 + 3 * d1, rtol=1e-12)
+
+
+def test_compensating_needle_stops_inside_the_tissue():
+    """A plan deeper than the 70 mm block is clamped 2 mm before the exit (the back face)."""
+    from needleplan.implant.deposition import EXIT_MARGIN_MM, within_tissue
+    from needleplan.needle.pose import NeedlePose
+    from needleplan.scenario import load_scenario
+
+    problem = load_scenario(None, ["mesh.element_size_mm=18"]).build()
+    deep = NeedlePose(np.array([45.0, 70.0, 30.0]), np.array([0.0, -1.0, 0.0]), 100.0)
+    assert within_tissue(problem, deep).depth_mm == pytest.approx(70.0 - EXIT_MARGIN_MM)
+    inside = NeedlePose(np.array([45.0, 70.0, 30.0]), np.array([0.0, -1.0, 0.0]), 40.0)
+    assert within_tissue(problem, inside) is inside

@@ -59,6 +59,24 @@ def withdrawal_note() -> str:
     return "" if withdrawal_available() else NOT_COMPUTED
 
 
+#: [choice] A compensating needle stops this far inside the tissue when its plan would push the
+#: tip out of the block (the distal seed is then placed as deep as the tissue allows), mm.
+EXIT_MARGIN_MM = 2.0
+
+
+def within_tissue(problem: Problem, pose: NeedlePose) -> NeedlePose:
+    """The pose with its depth clamped to :data:`EXIT_MARGIN_MM` before the needle would exit."""
+    from needleplan.needle.validity import check_needle_path
+
+    path = check_needle_path(
+        problem.tissue.mesh, NeedlePose(pose.insertion_point, pose.direction, 1e-3)
+    )
+    limit = path.exit_depth_mm - EXIT_MARGIN_MM
+    if pose.depth_mm <= limit:
+        return pose
+    return NeedlePose(pose.insertion_point, pose.direction, max(limit, 1e-3))
+
+
 def withdrawal_task(spec: dict[str, Any]) -> dict[str, Any]:
     """One needle in mode (b): seeds released on withdrawal, uncompensated or compensated.
 
@@ -75,6 +93,8 @@ def withdrawal_task(spec: dict[str, Any]) -> dict[str, Any]:
     runs: list[Any] = []
 
     def land(pose: NeedlePose, depths: Array) -> Array:
+        pose = within_tissue(problem, pose)
+        depths = np.minimum(depths, pose.depth_mm)
         runs.append(
             simulate_withdrawal(
                 problem.tissue, pose, problem.law, depths, settings=problem.settings
@@ -177,6 +197,7 @@ def needle_task(spec: dict[str, Any]) -> dict[str, Any]:
     seeds = np.asarray(spec["seeds_mm"], np.float64)
 
     def simulate(pose: NeedlePose) -> InsertionResult:
+        pose = within_tissue(problem, pose)
         return simulate_insertion(problem.tissue, pose, problem.law, seeds, problem.settings)
 
     if spec["mode"] == "uncompensated":
