@@ -216,6 +216,8 @@ def test_swap_without_exchange_holds_signals_between_the_renames(tmp_path, monke
     import needleplan.output.staging as staging
 
     out = our_output(tmp_path / "out", ["previous.json"])
+    # Python's own Ctrl-C handler, whatever an earlier test (a Dask cluster, a CLI run) left
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     monkeypatch.setattr(staging, "_exchange", lambda a, b: False)
     real_replace = os.replace
     calls = []
@@ -231,6 +233,7 @@ def test_swap_without_exchange_holds_signals_between_the_renames(tmp_path, monke
     with pytest.raises(KeyboardInterrupt), staged_directory(out) as stage:
         (stage / "new.json").write_text("new run")
     # the interrupt was held until both renames were done: --out is never missing
+    signal.signal(signal.SIGINT, previous)
     assert len(calls) == 2 and (out / "new.json").read_text() == "new run"
     assert not (out / "previous.json").exists()
 
