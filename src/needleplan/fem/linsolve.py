@@ -433,6 +433,10 @@ def factorize_free(
     dofs not free this time pinned (:func:`pinned_matrix`): its pattern does not change when
     the needle's constrained set does, so one analysis serves a whole simulation. Other solvers
     get the extracted block.
+
+    The pattern kept per matrix size depends on what this process factored before, so results
+    are bitwise reproducible for the same sequence of solves in a process and agree otherwise
+    to solver round-off (1e-14 mm on the default insertion).
     """
     s = get_linear_solver(solver)
     free = np.asarray(free, dtype=np.int64)
