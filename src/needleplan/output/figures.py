@@ -156,7 +156,7 @@ def plot_force_depth(
     finite = np.isfinite(force)
     for i, (label, d) in enumerate(events.items()):
         color = f"C{(i + 1) % 10}"
-        ax.axvline(d, color=color, ls="--", lw=1.0, label=f"{label} ({d:g} mm)")
+        ax.axvline(d, color=color, ls="--", lw=1.0, label=f"{label} ({d:.1f} mm)")
         if np.any(finite):
             j = np.flatnonzero(finite)[np.argmin(np.abs(depth[finite] - d))]
             ax.plot([d], [force[j]], "o", color=color, ms=6, mfc="none", mew=1.5)
