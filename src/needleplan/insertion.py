@@ -501,8 +501,21 @@ def simulate_insertion(
             frames.append(run.frame(float(depth)))
         if progress is not None:
             progress(record)
+    return result_of(run, pose, targets_initial, reference_initial, steps, frames)
+
+
+def result_of(
+    run: Any,
+    pose: NeedlePose,
+    targets_initial: Array,
+    reference_initial: Array,
+    steps: list[StepRecord],
+    frames: list[StepState] | None = None,
+) -> InsertionResult:
+    """The InsertionResult of a run's current state (nodal or embedded)."""
     final = run.targets.positions(run.X + run.u, run.tets)
-    errors = pose.distance_to_segment(final)
+    errors = pose.distance_to_segment(final) if len(final) else np.zeros(0)
+    states = run.node_states() if hasattr(run, "node_states") else run.state.copy()
     return InsertionResult(
         pose=pose,
         targets_initial=targets_initial,
@@ -512,9 +525,9 @@ def simulate_insertion(
         steps=steps,
         reference_nodes=run.X.copy(),
         displacement=run.u.copy(),
-        node_state=run.node_states() if st.interaction == "embedded" else run.state.copy(),
+        node_state=states,
         puncture_depth_mm=run.puncture_depth,
-        frames=frames,
+        frames=frames or [],
         target_reference_drift_mm=np.linalg.norm(run.targets.reference - reference_initial, axis=1),
     )
 

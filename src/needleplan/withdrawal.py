@@ -25,6 +25,7 @@ from needleplan.insertion import (
     StepRecord,
     Tissue,
     depth_schedule,
+    result_of,
 )
 from needleplan.mesh.locate import PointLocator
 from needleplan.needle.friction import StickSlipLaw
@@ -91,6 +92,7 @@ def simulate_withdrawal(
     pts = np.zeros((0, 3)) if targets is None else np.asarray(targets, dtype=np.float64)
     run = EmbeddedInsertion(tissue, pose, law, pts, st)
     targets_initial = run.targets.positions(run.X + run.u, run.tets)
+    reference_initial = run.targets.reference.copy()
     run.enter()
     steps: list[StepRecord] = []
     previous = 0.0
@@ -99,20 +101,7 @@ def simulate_withdrawal(
         previous = float(depth)
         if progress is not None:
             progress(steps[-1])
-    final = run.targets.positions(run.X + run.u, run.tets)
-    errors = pose.distance_to_segment(final) if len(pts) else np.zeros(0)
-    insertion = InsertionResult(
-        pose=pose,
-        targets_initial=targets_initial,
-        targets_final=final,
-        target_errors_mm=errors,
-        error_mm=float(errors.sum()),
-        steps=steps,
-        reference_nodes=run.X.copy(),
-        displacement=run.u.copy(),
-        node_state=run.node_states(),
-        puncture_depth_mm=run.puncture_depth,
-    )
+    insertion = result_of(run, pose, targets_initial, reference_initial, steps)
     released = np.zeros((depths.size, 3))
     landed = np.zeros((depths.size, 3))
     pending = list(range(depths.size))  # deepest first

@@ -40,10 +40,16 @@ _TASK_MODE = {
 
 
 def build_tasks(plan: ImplantPlan) -> list[Task]:
-    """The runner tasks: for every needle, the compensated (longer) and the uncompensated run."""
+    """The runner tasks: every needle compensated (longer) and not, mode (a), then mode (b)."""
     sc = plan.scenario.model_dump(mode="json")
+    modes = [("compensated", needle_task), ("uncompensated", needle_task)]
+    if withdrawal_available():
+        modes += [
+            ("compensated_withdrawal", withdrawal_task),
+            ("uncompensated_withdrawal", withdrawal_task),
+        ]
     tasks = []
-    for mode in ("compensated", "uncompensated"):
+    for mode, fn in modes:
         for k in range(len(plan.needles)):
             spec = {
                 "scenario": sc,
@@ -52,18 +58,7 @@ def build_tasks(plan: ImplantPlan) -> list[Task]:
                 "front_y_mm": plan.front_y_mm,
                 "mode": mode,
             }
-            tasks.append(Task(f"needle{k:03d}-{mode}", needle_task, spec))
-    if withdrawal_available():
-        for mode in ("compensated_withdrawal", "uncompensated_withdrawal"):
-            for k in range(len(plan.needles)):
-                spec = {
-                    "scenario": sc,
-                    "hole_mm": plan.hole_point(k).tolist(),
-                    "seeds_mm": plan.planned_seeds(k).tolist(),
-                    "front_y_mm": plan.front_y_mm,
-                    "mode": mode,
-                }
-                tasks.append(Task(f"needle{k:03d}-{mode}", withdrawal_task, spec))
+            tasks.append(Task(f"needle{k:03d}-{mode}", fn, spec))
     return tasks
 
 
