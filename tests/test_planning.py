@@ -364,3 +364,21 @@ def test_robustness_records_a_failed_perturbed_insertion():
     row = next(p for p in rob.to_dict()["perturbations"] if p["delta"] == 0.5)
     assert row["error_mm"] is None and "left the mesh" in row["failure"]
     assert rob.error("depth_mm", -0.5) == pytest.approx(0.5)
+
+
+def test_depth_limit_clamps_every_simulated_pose():
+    """A model that drags the distal target 20 mm deeper: its fixed point would leave a 50 mm
+    block; with the limit the optimizer stops at 48 mm and every simulated pose respects it."""
+    from needleplan.planning.linefit import FrontPlane, optimize_insertion
+
+    plane = FrontPlane.y_plane(70.0)
+    targets = np.array([[45.0, 45.0, 30.0], [45.0, 35.0, 30.0], [45.0, 25.0, 30.0]])
+    seen = []
+
+    def simulate(pose):
+        seen.append(pose.depth_mm)
+        return targets + np.array([0.0, -20.0, 0.0])
+
+    res = optimize_insertion(simulate, targets, plane, depth_limit=lambda pose: 48.0)
+    assert max(seen) <= 48.0 + 1e-12
+    assert res.final.pose.depth_mm == pytest.approx(48.0)

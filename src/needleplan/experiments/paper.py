@@ -24,7 +24,7 @@ import numpy as np
 
 from needleplan.insertion import InsertionError, simulate_insertion
 from needleplan.needle.pose import NeedlePose
-from needleplan.needle.validity import check_needle_path
+from needleplan.needle.validity import check_needle_path, depth_inside
 from needleplan.planning.linefit import (
     FrontPlane,
     PlanIteration,
@@ -126,6 +126,7 @@ def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None)
         if task.method in ("linefit", "linear", "paper-rule"):
             model = "linear" if task.method == "linear" else None
             simulate, n_nodes = _simulator(sc, targets, model)
+            mesh = sc.mesh.load()
             done: list[PlanIteration] = []
 
             def on_iteration(it: PlanIteration) -> None:
@@ -142,6 +143,7 @@ def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None)
                 min_step_deg=opt.min_step_deg,
                 callback=on_iteration,
                 damping=opt.adaptive_damping and task.method != "paper-rule",
+                depth_limit=lambda pose: depth_inside(mesh, pose),
             )
             final = res.final
             out: dict[str, Any] = {

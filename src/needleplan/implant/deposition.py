@@ -66,15 +66,12 @@ EXIT_MARGIN_MM = 2.0
 
 def within_tissue(problem: Problem, pose: NeedlePose) -> NeedlePose:
     """The pose with its depth clamped to :data:`EXIT_MARGIN_MM` before the needle would exit."""
-    from needleplan.needle.validity import check_needle_path
+    from needleplan.needle.validity import depth_inside
 
-    path = check_needle_path(
-        problem.tissue.mesh, NeedlePose(pose.insertion_point, pose.direction, 1e-3)
-    )
-    limit = path.exit_depth_mm - EXIT_MARGIN_MM
+    limit = depth_inside(problem.tissue.mesh, pose, EXIT_MARGIN_MM)
     if pose.depth_mm <= limit:
         return pose
-    return NeedlePose(pose.insertion_point, pose.direction, max(limit, 1e-3))
+    return NeedlePose(pose.insertion_point, pose.direction, limit)
 
 
 def withdrawal_task(spec: dict[str, Any]) -> dict[str, Any]:
@@ -221,6 +218,7 @@ def needle_task(spec: dict[str, Any]) -> dict[str, Any]:
         min_step_mm=opt.min_step_mm,
         min_step_deg=opt.min_step_deg,
         damping=opt.adaptive_damping,
+        depth_limit=lambda pose: within_tissue(problem, pose).depth_mm,
     )
     final = plan.iterations.index(plan.final)
     out = landing(problem, results[final], seeds)

@@ -190,3 +190,13 @@ def check_needle_path(
             field="depth",
         )
     return NeedlePath(entry_angle_deg=angle, exit_depth_mm=exit_depth)
+
+
+def depth_inside(mesh: TetMesh, pose: NeedlePose, margin_mm: float = 2.0) -> float:
+    """The deepest tip depth (mm) along ``pose``'s line that stays ``margin_mm`` inside the tissue.
+
+    [choice] Optimizers whose depth update would push the tip out of the tissue (a deep distal
+    target dragged far by friction) stop the needle here instead.
+    """
+    probe = NeedlePose(pose.insertion_point, pose.direction, 1e-3)
+    return max(float(check_needle_path(mesh, probe).exit_depth_mm) - margin_mm, 1e-3)

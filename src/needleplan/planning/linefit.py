@@ -353,6 +353,7 @@ def optimize_insertion(
     start: NeedlePose | None = None,
     callback: Callable[[PlanIteration], None] | None = None,
     damping: bool = False,
+    depth_limit: Callable[[NeedlePose], float] | None = None,
 ) -> PlanResult:
     """Run the paper's optimizer.
 
@@ -373,6 +374,8 @@ def optimize_insertion(
         stop-rule tolerances). Off, the iteration is exactly the paper's. Either way the
         optimizer has converged only when the undamped residual (proposal - p) passes the stop
         rule; with damping it stops as ``"stalled"`` when only the damped step does.
+    depth_limit : optional ``pose -> deepest admissible depth (mm)``; every pose is clamped to
+        it before it is simulated (a needle may not leave the tissue)
 
     Returns
     -------
@@ -382,7 +385,7 @@ def optimize_insertion(
     if t0.shape[0] < 2:
         raise InputError("the optimizer needs at least two targets to fit a line")
     tol = (tolerance_rel, min_step_mm, min_step_deg)
-    pose = start or initial_pose(t0, plane)
+    pose = _limited(start or initial_pose(t0, plane), depth_limit)
     history: list[PlanIteration] = []
     converged = False
     reason = "iteration limit"
@@ -392,7 +395,7 @@ def optimize_insertion(
         displaced = np.asarray(simulate(pose), dtype=np.float64).reshape(t0.shape)
         params = pose_parameters(pose, plane)
         point, direction = fit_line(displaced, into=-plane.normal)
-        proposal = pose_from_line(point, direction, displaced, plane)
+        proposal = _limited(pose_from_line(point, direction, displaced, plane), depth_limit)
         nxt = pose_parameters(proposal, plane)
         change = parameter_change(params, nxt)
         if damping:
@@ -449,5 +452,15 @@ def optimize_insertion(
             # alternates between two poses. More iterations would only repeat them.
             reason = "cycle"
             break
-        pose = pose_from_parameters(target, plane) if damping else proposal
+        pose = _limited(pose_from_parameters(target, plane), depth_limit) if damping else proposal
     return PlanResult(converged, history, t0, reason)
+
+
+def _limited(pose: NeedlePose, depth_limit: Callable[[NeedlePose], float] | None) -> NeedlePose:
+    """The pose with its depth clamped to ``depth_limit(pose)`` (if given)."""
+    if depth_limit is None:
+        return pose
+    limit = float(depth_limit(pose))
+    if pose.depth_mm <= limit:
+        return pose
+    return NeedlePose(pose.insertion_point, pose.direction, limit)
