@@ -7,6 +7,14 @@ import pytest
 
 from needleplan.mesh.tetmesh import TetMesh, signed_volumes
 
+#: Overrides of a fast embedded-needle scenario (coarse mesh, plain tets, 2 mm steps).
+FAST_EMBEDDED = [
+    "mesh.element_size_mm=15",
+    "needle.depth_mm=40",
+    "simulation.step_mm=2",
+    'material.element="linear_tet"',
+]
+
 # Kuhn (Freudenthal) split of the unit cube into 6 tets along the main diagonal 0-7.
 _CUBE_CORNERS = np.array(
     [[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [0, 0, 1], [1, 0, 1], [0, 1, 1], [1, 1, 1]]

@@ -10,19 +10,13 @@ import dataclasses
 import numpy as np
 import pytest
 
+from conftest import FAST_EMBEDDED as FAST
 from needleplan.embedded import contact_lengths
 from needleplan.fem.mollifier import ball_quadrature, mollified_weights
 from needleplan.insertion import InsertionError, InsertionSettings, simulate_insertion
 from needleplan.mesh.locate import PointLocator
 from needleplan.needle import NeedlePose, StickSlipLaw
 from needleplan.scenario import load_scenario
-
-FAST = [
-    "mesh.element_size_mm=15",
-    "needle.depth_mm=40",
-    "simulation.step_mm=2",
-    'material.element="linear_tet"',
-]
 
 
 @pytest.fixture(scope="module")

@@ -3,17 +3,11 @@
 import numpy as np
 import pytest
 
+from conftest import FAST_EMBEDDED as FAST
 from needleplan.insertion import InsertionSettings
 from needleplan.needle import StickSlipLaw
 from needleplan.scenario import load_scenario
 from needleplan.withdrawal import simulate_withdrawal
-
-FAST = [
-    "mesh.element_size_mm=15",
-    "needle.depth_mm=40",
-    "simulation.step_mm=2",
-    'material.element="linear_tet"',
-]
 
 
 @pytest.fixture(scope="module")

@@ -36,10 +36,10 @@ from numpy.typing import ArrayLike, NDArray
 from needleplan.fem.augmented import AugmentedAssembler
 from needleplan.fem.mollifier import mollified_weights
 from needleplan.fem.newton import solve_equilibrium
-from needleplan.fem.nodal_volume import make_assembler
 from needleplan.insertion import (
     InsertionError,
     InsertionSettings,
+    RunState,
     StepRecord,
     StepState,
     Tissue,
@@ -47,7 +47,6 @@ from needleplan.insertion import (
 from needleplan.mesh.locate import PointLocator
 from needleplan.needle.friction import NodeState, StickSlipLaw, next_states
 from needleplan.needle.pose import NeedlePose
-from needleplan.needle.targets import MaterialPoints
 
 Array = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -73,7 +72,7 @@ def contact_lengths(axial: Array, tip: float) -> Array:
     return out
 
 
-class EmbeddedInsertion:
+class EmbeddedInsertion(RunState):
     """Mutable state of one embedded-needle insertion (internal to :mod:`needleplan.insertion`)."""
 
     def __init__(
@@ -84,24 +83,13 @@ class EmbeddedInsertion:
         targets: ArrayLike,
         settings: InsertionSettings,
     ) -> None:
-        self.tissue, self.pose, self.law, self.settings = tissue, pose, law, settings
-        mesh = tissue.mesh
-        self.tets = mesh.tets
-        self.X = mesh.nodes.copy()
-        self.n = mesh.n_nodes
-        self.u = np.zeros((self.n, 3))
+        super().__init__(tissue, pose, law, targets, settings)
         self.u_prev = np.zeros((self.n, 3))  # displacement one step earlier (predictor)
-        self.asm = make_assembler(self.X, self.tets, tissue.material, tissue.element)
-        self.p = pose.insertion_point
-        self.v = pose.direction
         self.Q = np.eye(3) - np.outer(self.v, self.v)
         self.radius = settings.contact_radius_mm
         self.spacing = settings.station_spacing_mm
         self.k_station = settings.contact_stiffness_N_per_mm2 * self.spacing
         self.reference_locator = PointLocator(self.X, self.tets)
-        self.supports = tissue.support_constraints()
-        self.targets = MaterialPoints(targets)
-        self.targets.locate(self.X, self.tets)
         # stations
         self.W = sp.csr_matrix((0, self.n))
         self.centres = np.zeros((0, 3))  # reference centres of the stations, mm
@@ -109,11 +97,7 @@ class EmbeddedInsertion:
         self.anchor = np.zeros(0)  # needle coordinate of STUCK/TIP stations, mm
         self.direction = np.zeros(0)  # +1 / -1: the needle's slip relative to a SLIP station
         self.born = 0  # number of shaft stations born (birth positions j * spacing, j >= 1)
-        self.punctured = False
-        self.puncture_depth: float | None = None
         self.cut_weights: sp.csr_matrix | None = None
-        self.factorization = None
-        self.f = np.zeros((self.n, 3))  # dead loads of the last converged state
 
     # ------------------------------------------------------------------ helpers
     def mean_positions(self, u: Array) -> Array:

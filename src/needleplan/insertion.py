@@ -220,8 +220,12 @@ def depth_schedule(depth_mm: float, step_mm: float) -> Array:
     return np.linspace(depth_mm / n, depth_mm, n) if n > 1 else np.array([depth_mm])
 
 
-class _Insertion:
-    """Mutable state of one insertion run (internal)."""
+class RunState:
+    """What every needle model's run holds (internal).
+
+    The tissue's state, the needle's line, the supports and the targets (material points
+    located in the reference mesh).
+    """
 
     def __init__(
         self,
@@ -237,30 +241,45 @@ class _Insertion:
         self.X = mesh.nodes.copy()
         self.n = mesh.n_nodes
         self.u = np.zeros((self.n, 3))
-        self.f = np.zeros((self.n, 3))
+        self.f = np.zeros((self.n, 3))  # dead loads of the last converged state
         self.asm = make_assembler(self.X, self.tets, tissue.material, tissue.element)
-        self.R = orthonormal_frame(pose.direction)
         self.p = pose.insertion_point
         self.v = pose.direction
+        self.supports = tissue.support_constraints()
+        self.targets = MaterialPoints(targets)
+        self.targets.locate(self.X, self.tets)
+        self.punctured = False
+        self.puncture_depth: float | None = None
+        self.factorization: Any = None  # reduced tangent factorization, reused between solves
+
+
+class _Insertion(RunState):
+    """Mutable state of one insertion run of the paper's nodal model (internal)."""
+
+    def __init__(
+        self,
+        tissue: Tissue,
+        pose: NeedlePose,
+        law: StickSlipLaw,
+        targets: ArrayLike,
+        settings: InsertionSettings,
+    ) -> None:
+        super().__init__(tissue, pose, law, targets, settings)
+        mesh = tissue.mesh
+        self.R = orthonormal_frame(pose.direction)
         self.h = float(np.mean(mesh.edge_lengths()))
         self.cap = settings.length_cap * self.h
         self.state = np.zeros(self.n, dtype=np.int64)
         self.axial = np.zeros(self.n)  # needle coordinate of STUCK/TIP nodes, mm
         self.incidence = mesh.element_neighbours_of_nodes()
-        self.supports = tissue.support_constraints()
         held = np.zeros(self.n, dtype=bool)
         held[self.supports.nodes] = True
         self.held = held
         boundary = np.zeros(self.n, dtype=bool)
         boundary[mesh.boundary_nodes()] = True
         self.boundary = boundary
-        self.targets = MaterialPoints(targets)
-        self.targets.locate(self.X, self.tets)
-        self.punctured = False
-        self.puncture_depth: float | None = None
         self.cache: tuple[Array, Any] | None = None  # (f_int, tangent) assembled at self.u
         self.last_quality: float | None = None  # min dihedral angle around the last relocation
-        self.factorization: Any = None  # reduced tangent factorization, reused between solves
 
     # ------------------------------------------------------------------ helpers
     def needle_nodes(self) -> NDArray[np.int64]:

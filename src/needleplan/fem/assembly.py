@@ -35,6 +35,23 @@ def shape_gradients(nodes: Array, tets: NDArray[np.int64]) -> tuple[Array, Array
     return G, V
 
 
+def csr_pattern(
+    rows: NDArray[np.int64], cols: NDArray[np.int64], n_rows: int, n_cols: int
+) -> tuple[NDArray[np.int64], int, NDArray[np.int32], NDArray[np.int32]]:
+    """A fixed CSR pattern for COO entries (rows, cols), built once and refilled by bincount.
+
+    Returns the map from each COO entry to its CSR slot, the number of nonzeros, and the CSR
+    ``indices`` and ``indptr``: ``data = bincount(map, weights=values, minlength=nnz)``.
+    """
+    keys = np.asarray(rows, dtype=np.int64) * n_cols + np.asarray(cols, dtype=np.int64)
+    unique, inverse = np.unique(keys, return_inverse=True)
+    indices = (unique % n_cols).astype(np.int32)
+    counts = np.bincount(unique // n_cols, minlength=n_rows)
+    indptr = np.zeros(n_rows + 1, dtype=np.int32)
+    np.cumsum(counts, out=indptr[1:])
+    return inverse.reshape(-1), int(unique.size), indices, indptr
+
+
 class Assembler:
     """Residual, tangent and energy of a tet mesh of one hyperelastic (or linear) material.
 
@@ -75,14 +92,9 @@ class Assembler:
         self.element_dofs = dofs
         rows = np.repeat(dofs, 12, axis=1).ravel()
         cols = np.tile(dofs, (1, 12)).ravel()
-        keys = rows * self.n_dofs + cols
-        unique, inverse = np.unique(keys, return_inverse=True)
-        self._coo_to_csr = inverse.reshape(-1)
-        self._nnz = unique.size
-        self._indices = (unique % self.n_dofs).astype(np.int32)
-        counts = np.bincount(unique // self.n_dofs, minlength=self.n_dofs)
-        self._indptr = np.zeros(self.n_dofs + 1, dtype=np.int32)
-        np.cumsum(counts, out=self._indptr[1:])
+        self._coo_to_csr, self._nnz, self._indices, self._indptr = csr_pattern(
+            rows, cols, self.n_dofs, self.n_dofs
+        )
 
     # ------------------------------------------------------------------ kinematics
     def deformation_gradient(self, u: Array) -> Array:

@@ -30,7 +30,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from needleplan.fem.assembly import Assembler
+from needleplan.fem.assembly import Assembler, csr_pattern
 from needleplan.fem.materials import Material
 
 Array = NDArray[np.float64]
@@ -81,14 +81,9 @@ class NodalVolumeAssembler(Assembler):
         m = self.tets.shape[0]
         rows = np.repeat(self.corner_group.reshape(m, 4), 12, axis=1).ravel()  # (m*4*12,)
         cols = np.tile(self.element_dofs, (1, 4)).ravel()
-        keys = rows.astype(np.int64) * self.n_dofs + cols
-        unique, inverse = np.unique(keys, return_inverse=True)
-        self._b_map = inverse.reshape(-1)
-        self._b_nnz = unique.size
-        self._b_indices = (unique % self.n_dofs).astype(np.int32)
-        counts = np.bincount(unique // self.n_dofs, minlength=self.n_groups)
-        self._b_indptr = np.zeros(self.n_groups + 1, dtype=np.int64)
-        np.cumsum(counts, out=self._b_indptr[1:])
+        self._b_map, self._b_nnz, self._b_indices, self._b_indptr = csr_pattern(
+            rows, cols, self.n_groups, self.n_dofs
+        )
 
     # ------------------------------------------------------------------ volumetric part
     def nodal_volume_change(self, u: Array) -> Array:
