@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 import needleplan as npl
 from conftest import box_mesh
@@ -213,3 +214,52 @@ def test_modified_newton_reaches_the_same_state_with_fewer_factorizations():
     )
     np.testing.assert_allclose(again.displacement, ref.displacement, atol=1e-8)
     assert modified.factorizations < modified.iterations
+
+
+def test_krylov_newton_matches_direct_newton_with_far_fewer_factorizations():
+    """GMRES preconditioned by a kept factorization, across solves whose springs change.
+
+    A sequence of solves of a sheared neo-Hookean block, each with a different low-rank
+    penalty spring set (as the embedded needle's contact stations) and a larger shear: the
+    Krylov path must reach the states of direct Newton to solver tolerance while factorizing
+    far less often than once per solve.
+    """
+    from needleplan.fem.augmented import AugmentedAssembler
+
+    mesh, nodes, vals = sheared_block(shape=(3, 3, 6), shear=2.0)
+    base = Assembler(mesh.nodes, mesh.tets, NeoHookean(lam=LAM, mu=MU))
+    n = mesh.n_nodes
+    rng = np.random.default_rng(7)
+    kry = NewtonOptions(rtol=1e-10, reuse_factorization=True, krylov_iterations=40)
+    direct = NewtonOptions(rtol=1e-10)
+    u_k = u_d = None
+    fact = None
+    total_fact = 0
+    solves = 6
+    for k in range(solves):
+        rows = rng.choice(3 * n, size=2 * (k + 1), replace=False)
+        C = np.zeros((rows.size, 3 * n))
+        C[np.arange(rows.size), rows] = 1.0
+        A = 0.05 * (C.T @ C)
+        b = 0.05 * C.T @ rng.uniform(-0.5, 0.5, rows.size)
+        asm = AugmentedAssembler(base, sp.csr_matrix(A), b)
+        cons = NodalConstraints.fixed(nodes, (1.0 + 0.2 * k) * vals)
+        rk = solve_equilibrium(asm, cons, options=kry, u_start=u_k, factorization=fact)
+        rd = solve_equilibrium(asm, cons, options=direct, u_start=u_d)
+        fact, u_k, u_d = rk.factorization, rk.displacement, rd.displacement
+        total_fact += rk.factorizations
+        scale = float(np.abs(rd.displacement).max())
+        assert np.abs(rk.displacement - rd.displacement).max() <= 1e-6 * scale
+        assert rk.krylov_iterations > 0
+    assert total_fact <= solves // 2
+
+
+def test_krylov_is_skipped_below_its_size_threshold():
+    mesh, nodes, vals = sheared_block(shear=2.0)
+    asm = Assembler(mesh.nodes, mesh.tets, NeoHookean(lam=LAM, mu=MU))
+    cons = NodalConstraints.fixed(nodes, vals)
+    opt = NewtonOptions(reuse_factorization=True, krylov_iterations=40, krylov_min_dofs=10**6)
+    res = solve_equilibrium(asm, cons, options=opt)
+    assert res.krylov_iterations == 0 and res.factorizations >= 1
+    with pytest.raises(ValueError):
+        NewtonOptions(krylov_iterations=-1)

@@ -183,3 +183,42 @@ def test_other_geometry_and_bad_arguments():
         box_with_ellipsoid(semi_axes_mm=(1, -1, 1))
     with pytest.raises(ValueError, match="more than"):
         box_with_ellipsoid(element_size_mm=0.05)
+
+
+@pytest.mark.parametrize(
+    "band", [None, (45.0, 30.0, 8.0, 4.0), (20.0, 50.0, 12.0, 3.0), (45.0, 30.0, 60.0, 6.0)]
+)
+@pytest.mark.parametrize("refinement", [1.0, 1.5])
+def test_closed_form_counts_equal_the_built_mesh(band, refinement):
+    from needleplan import workload
+    from needleplan.mesh.phantom import box_with_ellipsoid
+
+    size, centre, semi = [90.0, 70.0, 60.0], [45.0, 25.0, 30.0], [25.0, 22.0, 20.0]
+    kw = {} if band is None else dict(
+        band_centre_xz_mm=band[:2], band_half_width_mm=band[2], band_element_size_mm=band[3]
+    )
+    mesh = box_with_ellipsoid(
+        size, centre, semi, element_size_mm=13.0, refinement=refinement,
+        axial_element_size_mm=6.0, **kw,
+    )
+    n, m = workload.phantom_counts(
+        size, 13.0, refinement=refinement, band=band, axial_element_size_mm=6.0
+    )
+    assert (n, m) == (mesh.n_nodes, mesh.n_elements)
+
+
+def test_band_without_centre_follows_the_targets():
+    from needleplan.scenario import load_scenario
+
+    targets = "targets.points_mm=[[30.0,35.0,20.0],[34.0,25.0,24.0]]"
+    sc = load_scenario(None, ["mesh.band={half_width_mm=6.0,element_size_mm=3.0}", targets])
+    # centred on the targets' x-z box (32, 22), widened by its half extent 2 mm
+    assert sc.mesh.band_box(sc.targets.points_mm) == (32.0, 22.0, 8.0)
+    mesh = sc.load_mesh()
+    edge = (np.abs(mesh.nodes[:, 1] - 70.0) < 1e-9) & (np.abs(mesh.nodes[:, 2]) < 1e-9)
+    x = np.unique(np.round(mesh.nodes[edge, 0], 9))  # lattice corners on the front-bottom edge
+    fine = np.diff(x)[(x[:-1] >= 24.0 - 1e-9) & (x[1:] <= 40.0 + 1e-9)]
+    assert fine.size >= 5 and fine.max() <= 3.0 * 1.1  # ~3 mm cells (16 mm / 5) in [24, 40]
+    assert np.diff(x).max() > 8.0  # coarse far away
+    fixed = load_scenario(None, ["mesh.band={centre_xz_mm=[45.0,30.0]}", targets])
+    assert fixed.mesh.band_box(fixed.targets.points_mm) == (45.0, 30.0, 10.0)

@@ -739,7 +739,7 @@ def mesh(
         sc = _load(scenario, overrides)
         base = scenario.parent if scenario else None
         sc.check_work(base_dir=base, solve=False)
-        m = sc.mesh.load(base)
+        m = sc.load_mesh(base)
         sc.check_work(m, solve=False)
         try:
             write_mesh(output, m)

@@ -113,12 +113,24 @@ class EmbeddedInsertion(RunState):
     ) -> tuple[Array, Array]:
         """Map positions (p, 3) in the configuration ``u`` (default: current) to the reference.
 
-        Returns the reference points of those inside the deformed tissue and the inside mask;
-        raises InsertionError for a point outside unless ``skip_outside``.
+        Returns the reference points of those inside the deformed tissue and the inside mask.
+        A point outside by less than the contact radius counts as inside, at the nearest point
+        of its closest element: the dimple the needle pulls into the surface around the entry
+        is deeper on the needle line than the stations' mean (which the needle holds), so on a
+        fine mesh the tip can lie just outside the resolved surface while it is physically in
+        the cut. Farther out, an InsertionError is raised unless ``skip_outside``.
         """
         x = self.X + (self.u if u is None else u)
         loc = PointLocator(x, self.tets)
         elem, bary, inside = loc.locate_nearest(points, tol=1e-9)
+        if not inside.all():
+            out = np.flatnonzero(~inside)
+            clamped = np.clip(bary[out], 0.0, None)
+            clamped /= clamped.sum(axis=1, keepdims=True)
+            near = np.einsum("pa,pai->pi", clamped, x[self.tets[elem[out]]])
+            close = np.linalg.norm(near - points[out], axis=1) <= self.radius
+            bary[out[close]] = clamped[close]
+            inside[out[close]] = True
         if not inside.all() and not skip_outside:
             k = int(np.flatnonzero(~inside)[0])
             depth = float(self.axial(points[k]))
@@ -236,6 +248,8 @@ class EmbeddedInsertion(RunState):
                 self.reference_locator, tip_ref, self.radius, self.n
             )
         self.anchor[self.state == NodeState.STUCK] += delta
+        # shares first taken in the predicted end-of-step configuration (last motion repeated)
+        predicted = 2.0 * self.u - self.u_prev
         self.u_prev = self.u.copy()
         start_axial = self.axial(self.mean_positions(self.u))
         frozen = np.zeros(self.state.size, dtype=bool)
@@ -244,7 +258,8 @@ class EmbeddedInsertion(RunState):
         passes = 0
         reaction = np.zeros((self.n, 3))
         forces = np.zeros((self.n, 3))
-        shares_used = self.shares(self.u, depth)
+        shares_used = self.shares(predicted, depth)
+        previous: tuple[Array, Array] | None = None  # (shares used, shares found) last pass
         for passes in range(1, st.max_state_iterations + 1):  # noqa: B007
             A, b, forces = self.coupling(depth, shares_used)
             asm = AugmentedAssembler(self.asm, A, b)
@@ -267,7 +282,11 @@ class EmbeddedInsertion(RunState):
             rel_slip = delta - (axial_now - start_axial)
             spring = self.station_forces(self.u, depth)
             threshold = self.law.cutting_N if self.punctured else self.law.puncture_N
-            inconsistent = abs(shares.sum() - shares_used.sum()) > 0.02 * max(shares.sum(), 1.0)
+            # only the shares of stations that carry friction matter (the tip station's does not)
+            rub = (self.state == NodeState.SLIP) | (self.state == NodeState.STUCK)
+            inconsistent = abs(shares[rub].sum() - shares_used[rub].sum()) > 0.02 * max(
+                shares[rub].sum(), 1.0
+            )
             active = self.state != NodeState.FREE
             new = self.state.copy()
             new[active] = next_states(
@@ -280,9 +299,26 @@ class EmbeddedInsertion(RunState):
                 frozen=frozen[active],
             )
             changed = new != self.state
-            # the friction loads use the shares at the start of each pass (they change by far
-            # less than the friction's 5 % budget within a step)
-            shares_used = shares
+            log.debug(
+                "depth %.2f pass %d: %d state changes, shares %.4f -> %.4f mm",
+                depth,
+                passes,
+                int(changed.sum()),
+                shares_used[rub].sum(),
+                shares[rub].sum(),
+            )
+            # The friction loads use the shares of the start of each pass: a fixed point
+            # shares = g(shares), through the entry surface, which the friction pulls in. Its
+            # slope is negative after puncture (about -0.7: plain iteration oscillates for
+            # many passes), so the update is relaxed by the secant slope of the last two passes.
+            if changed.any() or previous is None:
+                relaxed = shares
+            else:
+                dx, dg = shares_used - previous[0], shares - previous[1]
+                slope = float(dg @ dx) / float(dx @ dx) if float(dx @ dx) > 0 else 0.0
+                relaxed = shares_used + (shares - shares_used) / (1.0 - min(slope, 0.5))
+            previous = None if changed.any() else (shares_used, shares)
+            shares_used = relaxed
             if not changed.any() and not inconsistent:
                 limit_hit = False
                 break

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
+from numpy.typing import ArrayLike
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from needleplan.errors import NeedlePathError, OverrideError, ScenarioError
@@ -49,11 +50,32 @@ class _Model(BaseModel):
 
 # ----------------------------------------------------------------------------------- mesh
 class BandConfig(_Model):
-    """A band of fine elements along the needle direction (y) around x = x_c, z = z_c."""
+    """A band of fine elements along the needle direction (y) around x = x_c, z = z_c.
 
-    centre_xz_mm: Annotated[list[FiniteFloat], Field(min_length=2, max_length=2)] = [45.0, 30.0]
+    Without ``centre_xz_mm`` the band follows the targets: it is centred on their x-z bounding
+    box and widened by its half extent, so that it covers the needle path to every target (and
+    the optimizer's iterations, which move the path by a few mm) with ``half_width_mm`` to
+    spare on each side.
+    """
+
+    centre_xz_mm: Annotated[list[FiniteFloat], Field(min_length=2, max_length=2)] | None = None
     half_width_mm: PositiveFloat = 10.0
     element_size_mm: PositiveFloat = 5.0
+
+    def box(self, targets_mm: ArrayLike | None) -> tuple[float, float, float]:
+        """Centre x, centre z and half width (mm) of the band for these targets (k, 3) mm."""
+        if self.centre_xz_mm is not None:
+            return float(self.centre_xz_mm[0]), float(self.centre_xz_mm[1]), self.half_width_mm
+        t = np.asarray(targets_mm if targets_mm is not None else [], dtype=np.float64)
+        if t.size == 0:
+            raise ScenarioError(
+                "mesh.band: without mesh.band.centre_xz_mm the band follows the targets, "
+                "but there are none"
+            )
+        t = t.reshape(-1, 3)
+        lo, hi = t[:, [0, 2]].min(axis=0), t[:, [0, 2]].max(axis=0)
+        c = 0.5 * (lo + hi)
+        return float(c[0]), float(c[1]), self.half_width_mm + 0.5 * float((hi - lo).max())
 
 
 #: Named resolutions of the phantom: the fields a ``mesh.preset`` sets (over any given value).
@@ -103,10 +125,15 @@ class PhantomMesh(_Model):
             raise ValueError("all three values must be at least 0.001 mm")
         return v
 
-    def load(self, base_dir: Path | None = None) -> TetMesh:
-        """Generate the mesh."""
+    def band_box(self, targets_mm: ArrayLike | None = None) -> tuple[float, float, float] | None:
+        """The band's (x_c, z_c, half width) mm for these targets, or None without a band."""
+        return None if self.band is None else self.band.box(targets_mm)
+
+    def load(self, base_dir: Path | None = None, targets_mm: ArrayLike | None = None) -> TetMesh:
+        """Generate the mesh (a band without a centre follows ``targets_mm`` (k, 3) mm)."""
         from needleplan.mesh.phantom import box_with_ellipsoid
 
+        box = self.band_box(targets_mm)
         return box_with_ellipsoid(
             self.size_mm,
             self.prostate_centre_mm,
@@ -114,8 +141,8 @@ class PhantomMesh(_Model):
             element_size_mm=self.element_size_mm,
             snap_interface=self.snap_interface,
             refinement=self.refinement,
-            band_centre_xz_mm=None if self.band is None else self.band.centre_xz_mm,
-            band_half_width_mm=10.0 if self.band is None else self.band.half_width_mm,
+            band_centre_xz_mm=None if box is None else box[:2],
+            band_half_width_mm=10.0 if box is None else box[2],
             band_element_size_mm=None if self.band is None else self.band.element_size_mm,
             axial_element_size_mm=self.axial_element_size_mm,
         )
@@ -332,6 +359,10 @@ class SimulationConfig(_Model):
     min_dihedral_deg: Annotated[float, Field(ge=0, lt=60)] = 5.0
     linear_solver: str = "auto"  # "auto" (Pardiso if installed, else scipy), "scipy", "pardiso"
     modified_newton: bool = True  # reuse the factorized tangent while it converges fast
+    # GMRES iterations per Newton solve preconditioned by the kept factorization (0: off),
+    # used on systems of at least krylov_min_dofs free dofs
+    krylov_iterations: Annotated[int, Field(ge=0, le=500)] = 40
+    krylov_min_dofs: Annotated[int, Field(ge=0)] = 6000
 
     @field_validator("linear_solver")
     @classmethod
@@ -366,6 +397,8 @@ class SimulationConfig(_Model):
                 linear_solver=self.linear_solver,
                 reuse_factorization=self.modified_newton,
                 reuse_max_ratio=self.newton_reuse_ratio,
+                krylov_iterations=self.krylov_iterations,
+                krylov_min_dofs=self.krylov_min_dofs,
             ),
             max_state_iterations=self.max_state_iterations,
             pickup_radius=self.pickup_radius_elements,
@@ -469,11 +502,8 @@ class Scenario(_Model):
             workload.check_mesh_counts(n, m, lim, source, solve=solve)
         elif isinstance(self.mesh, PhantomMesh):
             mc = self.mesh
-            band = (
-                None
-                if mc.band is None
-                else (*mc.band.centre_xz_mm, mc.band.half_width_mm, mc.band.element_size_mm)
-            )
+            box = mc.band_box(self.targets.points_mm)
+            band = None if box is None or mc.band is None else (*box, mc.band.element_size_mm)
             n, m = workload.phantom_counts(
                 mc.size_mm,
                 mc.element_size_mm,
@@ -502,6 +532,12 @@ class Scenario(_Model):
                 element=self.material.element,
             )
 
+    def load_mesh(self, base_dir: Path | None = None) -> TetMesh:
+        """The scenario's mesh (a phantom's band without a centre follows the targets)."""
+        if isinstance(self.mesh, PhantomMesh):
+            return self.mesh.load(base_dir, self.targets.points_mm)
+        return self.mesh.load(base_dir)
+
     def build(
         self, base_dir: Path | None = None, keep_frames: bool = False, *, check_pose: bool = True
     ) -> Problem:
@@ -519,7 +555,7 @@ class Scenario(_Model):
         from needleplan.needle.validity import check_needle_path, check_targets_inside
 
         self.check_work(base_dir=base_dir)
-        mesh = self.mesh.load(base_dir)
+        mesh = self.load_mesh(base_dir)
         self.check_work(mesh)
         fixed, supports = self.supports.build(mesh)
         tissue = Tissue(mesh, self.material.build(mesh), fixed, supports, self.material.element)

@@ -37,6 +37,8 @@ _BYTES_PER_ELEMENT = 4.0e3
 _FILL_BYTES_PER_NODE2 = 14.0
 _MESH_BYTES_PER_NODE = 200.0
 _MESH_BYTES_PER_ELEMENT = 300.0
+#: Graded axes with at most this many cells (bound) are counted exactly by building them.
+_EXACT_AXIS_CELLS = 100_000
 
 
 def machine_memory_bytes() -> float:
@@ -95,7 +97,11 @@ def _cells(length: float, h: float) -> float:
 
 
 def _graded_cells(length: float, h: float, band: tuple[float, float, float] | None) -> float:
-    """Upper bound of the cells along a phantom axis with an optional fine band (lo, hi, h_f)."""
+    """Cells along a phantom axis with an optional fine band (lo, hi, h_f).
+
+    Exact (the 1D axis is built) unless the closed-form upper bound is over
+    ``_EXACT_AXIS_CELLS``, when that bound is returned.
+    """
     if band is None:
         return _cells(length, h)
     lo, hi, hf = band
@@ -103,8 +109,12 @@ def _graded_cells(length: float, h: float, band: tuple[float, float, float] | No
     fine = _cells(inner, hf) if inner > 0 else 1.0
     if not (math.isfinite(fine) and h > 0 and hf > 0 and math.isfinite(h / hf)):
         return math.inf
-    graded = math.ceil(math.log(max(h / hf, 1.0)) / math.log(1.4)) + _cells(length, h)
-    return fine + 2 * graded + 2
+    bound = fine + 2 * (math.ceil(math.log(max(h / hf, 1.0)) / math.log(1.4)) + _cells(length, h))
+    if bound + 2 > _EXACT_AXIS_CELLS:
+        return bound + 2
+    from needleplan.mesh.phantom import graded_axis  # cheap 1D construction, exact count
+
+    return float(graded_axis(length, h, band).size - 1)
 
 
 def phantom_counts(
@@ -118,7 +128,7 @@ def phantom_counts(
     """Node and element counts (as floats, possibly inf) of the BCC phantom, in closed form.
 
     With ``refinement``, a ``band`` (x_c, z_c, half width, element size; mm) and an axial
-    element size, the counts of graded axes are upper bounds.
+    element size, graded axes are counted exactly (upper bounds for absurdly fine ones).
 
     ``n_a = max(1, round(L_a / h))`` cells per axis; nodes: cell corners, cell centres and
     boundary-face centres ``(nx+1)(ny+1)(nz+1) + nx ny nz + 2 (nx ny + ny nz + nz nx)``;

@@ -126,7 +126,7 @@ def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None)
         if task.method in ("linefit", "linear", "paper-rule"):
             model = "linear" if task.method == "linear" else None
             simulate, n_nodes = _simulator(sc, targets, model)
-            mesh = sc.mesh.load()
+            mesh = sc.load_mesh()
             done: list[PlanIteration] = []
 
             def on_iteration(it: PlanIteration) -> None:

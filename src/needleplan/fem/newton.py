@@ -49,6 +49,18 @@ class NewtonOptions:
         the same constrained dofs) while each iteration reduces the residual at least by the
         factor ``reuse_max_ratio``; refactor at the current state otherwise. Exact Newton
         (quadratic convergence) when False.
+    krylov_iterations : with ``reuse_factorization``, solve each Newton system with the
+        *current* tangent by GMRES preconditioned with the kept factorization, at most this
+        many iterations (0: off, plain modified Newton). A kept factorization of a nearby
+        tangent makes GMRES converge in a few iterations, and in at most r + 1 when the two
+        differ by a rank-r change (new contact springs), so the Newton iterations stay those
+        of exact Newton while factorizations become rare. When GMRES does not converge the
+        tangent is refactored at the current state and solved directly.
+    krylov_refactor_after : refactor for the next solve once a GMRES solve needed more than
+        this many iterations (the kept factorization has gone stale).
+    krylov_min_dofs : GMRES is used only for systems of at least this many free dofs; below,
+        factorizations are cheaper than the tangent assemblies GMRES needs (measured: the
+        653-node default insertion takes 8.6 s with GMRES against 6.5 s without).
     """
 
     rtol: float = 1e-10
@@ -60,12 +72,24 @@ class NewtonOptions:
     linear_solver: str | LinearSolver = "auto"
     reuse_factorization: bool = False
     reuse_max_ratio: float = 0.2
+    krylov_iterations: int = 0
+    krylov_refactor_after: int = 15
+    krylov_min_dofs: int = 0
 
     def __post_init__(self) -> None:
         if not (self.rtol > 0 and self.dtol > 0 and self.atol >= 0):
             raise ValueError("tolerances must be positive")
         if self.max_iterations < 1 or self.max_cutbacks < 0 or self.line_search_steps < 0:
             raise ValueError("iteration limits must be non-negative (max_iterations >= 1)")
+        if self.krylov_iterations < 0 or self.krylov_refactor_after < 1 or self.krylov_min_dofs < 0:
+            raise ValueError(
+                "krylov_iterations and krylov_min_dofs must be >= 0, krylov_refactor_after >= 1"
+            )
+
+    @property
+    def krylov(self) -> bool:
+        """Whether Newton systems are solved by GMRES preconditioned with a kept factorization."""
+        return self.reuse_factorization and self.krylov_iterations > 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -103,6 +127,7 @@ class EquilibriumResult:
     tangent: sp.csr_matrix | None = field(default=None, repr=False)
     factorizations: int = 0
     factorization: Factorization | None = field(default=None, repr=False)
+    krylov_iterations: int = 0
 
 
 class _Increment:
@@ -132,6 +157,9 @@ class _Increment:
         )
         self.factorizations = 0
         self.iterations = 0
+        self.krylov_iterations = 0
+        self.stale = False  # the kept factorization needed many GMRES iterations last time
+        self.krylov = options.krylov and self.free.size >= options.krylov_min_dofs
         self.history: list[float] = []
         # Residuals below this are round-off (forces of strain ~1e-13 in double precision).
         self.roundoff = 1e3 * np.finfo(float).eps * assembler.force_scale
@@ -139,7 +167,7 @@ class _Increment:
 
     def evaluate(self, u: Array) -> tuple[Array, sp.csr_matrix | None]:
         """Internal force and (unless only forces are needed) tangent at u."""
-        if self.opt.reuse_factorization:
+        if self.opt.reuse_factorization and not self.krylov:
             return self.asm.internal_force(u), None
         return self.asm.force_and_tangent(u)
 
@@ -209,15 +237,25 @@ class _Increment:
             if closed and r0 is None:
                 r0 = rnorm
             ratio = rnorm / r_last if np.isfinite(r_last) and r_last > 0 else 0.0
-            if self.fact is None or not opt.reuse_factorization or ratio > opt.reuse_max_ratio:
-                cache = (f_int, self.refactor(u, K))
-            assert self.fact is not None
-            rhs = -r_f
-            if self.pd.size:
-                rhs = rhs - self.fact.K_fp @ gap
-            d_loc = np.zeros(self.asm.n_dofs)
-            if self.free.size:
-                d_loc[self.free] = self.fact.solve(rhs)  # type: ignore[operator]
+            d_loc = None
+            if self.krylov and self.fact is not None and not self.stale and K is not None:
+                d_loc = self._krylov_step(K, r_f, gap, tol / max(rnorm, 1e-300))
+            if d_loc is None:
+                if (
+                    self.fact is None
+                    or not opt.reuse_factorization
+                    or ratio > opt.reuse_max_ratio
+                    or self.krylov
+                ):
+                    cache = (f_int, self.refactor(u, K))
+                    self.stale = False
+                assert self.fact is not None
+                rhs = -r_f
+                if self.pd.size:
+                    rhs = rhs - self.fact.K_fp @ gap
+                d_loc = np.zeros(self.asm.n_dofs)
+                if self.free.size:
+                    d_loc[self.free] = self.fact.solve(rhs)  # type: ignore[operator]
             d_loc[self.pd] = gap
             d = self.glob(d_loc)
             self.iterations += 1
@@ -232,6 +270,70 @@ class _Increment:
             dnorm = alpha * float(np.linalg.norm(d))
             r_last = rnorm if closed else np.inf
         raise AssertionError("unreachable")  # pragma: no cover
+
+    def _krylov_step(
+        self, K: sp.csr_matrix, r_f: Array, gap: Array, relative_tol: float
+    ) -> Array | None:
+        """The Newton step (local dofs) for the current tangent ``K`` by preconditioned GMRES.
+
+        The linear residual is brought below ``0.3 relative_tol`` (capped to [1e-8, 1e-2]) of
+        the right-hand side, so that the step ends inside the Newton tolerance wherever the
+        tangent is accurate; None when GMRES does not converge in ``krylov_iterations``.
+        """
+        import scipy.sparse.linalg as spla
+
+        assert self.fact is not None
+        n_f = self.free.size
+        if n_f == 0:
+            return np.zeros(self.asm.n_dofs)
+        full = np.zeros(self.asm.n_dofs)
+
+        def apply(x_f: Array) -> Array:
+            full[:] = 0.0
+            full[self.free] = x_f
+            return self.local(K @ self.glob(full))[self.free]
+
+        rhs = -r_f
+        if self.pd.size:
+            g = np.zeros(self.asm.n_dofs)
+            g[self.pd] = gap
+            rhs = rhs - self.local(K @ self.glob(g))[self.free]
+        if not float(np.linalg.norm(rhs)) > 0.0:
+            return np.zeros(self.asm.n_dofs)
+        solve = self.fact.solve
+        A = spla.LinearOperator((n_f, n_f), matvec=apply, dtype=np.float64)
+        M = spla.LinearOperator((n_f, n_f), matvec=solve, dtype=np.float64)  # type: ignore[arg-type]
+        count = [0]
+
+        def counter(_: object) -> None:
+            count[0] += 1
+
+        eta = float(np.clip(0.3 * relative_tol, 1e-8, 1e-2))
+        m = self.opt.krylov_iterations
+        # scipy's GMRES tests the preconditioned residual, then the true one once per restart
+        # cycle: allow a second cycle, and accept on the true residual (10x slack)
+        x, _ = spla.gmres(
+            A,
+            rhs,
+            M=M,
+            rtol=eta,
+            atol=0.0,
+            restart=m,
+            maxiter=2,
+            callback=counter,
+            callback_type="pr_norm",
+        )
+        self.krylov_iterations += count[0]
+        if not np.all(np.isfinite(x)):
+            return None
+        true = float(np.linalg.norm(rhs - apply(x)))
+        if not true <= 10.0 * eta * float(np.linalg.norm(rhs)):
+            return None
+        if count[0] > self.opt.krylov_refactor_after:
+            self.stale = True
+        d_loc = np.zeros(self.asm.n_dofs)
+        d_loc[self.free] = x
+        return d_loc
 
     def _line_search(
         self, u: Array, d: Array, f_ext: Array, rnorm: float | None
@@ -360,4 +462,5 @@ def solve_equilibrium(
         tangent=K,
         factorizations=inc.factorizations,
         factorization=inc.fact,
+        krylov_iterations=inc.krylov_iterations,
     )

@@ -76,7 +76,7 @@ def tissue_box(plan: ImplantPlan) -> tuple[np.ndarray, np.ndarray]:
     m = plan.scenario.mesh
     if m.kind == "phantom":
         return np.zeros(3), np.asarray(m.size_mm, float)
-    return m.load().bounding_box()
+    return plan.scenario.load_mesh().bounding_box()
 
 
 def _seed_arrays(
