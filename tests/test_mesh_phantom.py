@@ -222,3 +222,13 @@ def test_band_without_centre_follows_the_targets():
     assert np.diff(x).max() > 8.0  # coarse far away
     fixed = load_scenario(None, ["mesh.band={centre_xz_mm=[45.0,30.0]}", targets])
     assert fixed.mesh.band_box(fixed.targets.points_mm) == (45.0, 30.0, 10.0)
+
+
+def test_with_targets_moves_a_following_band():
+    from needleplan.scenario import load_scenario
+
+    sc = load_scenario(None, ["mesh.band={half_width_mm=6.0,element_size_mm=3.0}"])
+    moved = sc.with_targets([[20.0, 30.0, 40.0]])
+    assert sc.mesh.band_box(sc.targets.points_mm) == (45.0, 30.0, 6.0)
+    assert moved.mesh.band_box(moved.targets.points_mm) == (20.0, 40.0, 6.0)
+    assert moved.targets.points_mm == [[20.0, 30.0, 40.0]]

@@ -532,6 +532,13 @@ class Scenario(_Model):
                 element=self.material.element,
             )
 
+    def with_targets(self, points_mm: ArrayLike) -> Scenario:
+        """The scenario with other targets (k, 3) mm (a band without centre follows them)."""
+        pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3).tolist()
+        return self.model_copy(
+            update={"targets": self.targets.model_copy(update={"points_mm": pts})}
+        )
+
     def load_mesh(self, base_dir: Path | None = None) -> TetMesh:
         """The scenario's mesh (a phantom's band without a centre follows the targets)."""
         if isinstance(self.mesh, PhantomMesh):

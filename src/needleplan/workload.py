@@ -106,7 +106,7 @@ def _graded_cells(length: float, h: float, band: tuple[float, float, float] | No
         return _cells(length, h)
     lo, hi, hf = band
     inner = max(0.0, min(length, hi) - max(0.0, lo))
-    fine = _cells(inner, hf) if inner > 0 else 1.0
+    fine = 2 * _cells(0.5 * inner, hf) if inner > 0 else 1.0
     if not (math.isfinite(fine) and h > 0 and hf > 0 and math.isfinite(h / hf)):
         return math.inf
     bound = fine + 2 * (math.ceil(math.log(max(h / hf, 1.0)) / math.log(1.4)) + _cells(length, h))

@@ -75,8 +75,8 @@ def run_study_task(task: StudyTask) -> dict[str, Any]:
     """Run one task; returns a JSON-ready dictionary."""
     from threadpoolctl import threadpool_limits
 
-    sc = refined(task.scenario, task.refinement)
     targets = set_targets(task.set_id)
+    sc = refined(task.scenario, task.refinement).with_targets(targets)
     plane = front(sc)
     t0 = time.perf_counter()
     with threadpool_limits(limits=1):

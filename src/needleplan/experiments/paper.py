@@ -112,8 +112,8 @@ def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None)
     """Run one task; returns a JSON-ready dictionary. Pure, apart from ``report`` messages."""
     from threadpoolctl import threadpool_limits
 
-    sc = Scenario.model_validate(task.scenario)
     targets = set_targets(task.set_id)
+    sc = Scenario.model_validate(task.scenario).with_targets(targets)
     plane = _front(sc)
     t0 = time.perf_counter()
 

@@ -85,7 +85,7 @@ def withdrawal_task(spec: dict[str, Any]) -> dict[str, Any]:
     from needleplan.planning.release import needle_through, optimize_release
     from needleplan.withdrawal import simulate_withdrawal
 
-    problem = _problem(json.dumps(spec["scenario"], sort_keys=True))
+    problem = _problem(json.dumps(spec["scenario"], sort_keys=True), spec["seeds_mm"])
     seeds = np.asarray(spec["seeds_mm"], np.float64)
     runs: list[Any] = []
 
@@ -151,10 +151,26 @@ def planned_line_pose(hole_point: ArrayLike, seeds: ArrayLike) -> NeedlePose:
     return NeedlePose(p, v, depth_to_distal(p, v, distal))
 
 
+def _problem(scenario_json: str, seeds: ArrayLike) -> Problem:
+    """The built problem of a scenario for a needle's seeds (cached per worker process).
+
+    Tasks share the mesh, unless the phantom has a band that follows the targets: then each
+    needle gets the mesh banded along its own seeds.
+    """
+    sc = Scenario.model_validate(json.loads(scenario_json))
+    band = getattr(sc.mesh, "band", None)
+    if band is None or band.centre_xz_mm is not None:
+        return _built(scenario_json, "")
+    key = json.dumps(np.asarray(seeds, np.float64).reshape(-1, 3).round(9).tolist())
+    return _built(scenario_json, key)
+
+
 @lru_cache(maxsize=4)
-def _problem(scenario_json: str) -> Problem:
-    """The built problem of a scenario (cached per worker process: tasks share the mesh)."""
-    return Scenario.model_validate(json.loads(scenario_json)).build()
+def _built(scenario_json: str, targets_json: str) -> Problem:
+    sc = Scenario.model_validate(json.loads(scenario_json))
+    if targets_json:
+        sc = sc.with_targets(json.loads(targets_json))
+    return sc.build()
 
 
 def landing(problem: Problem, result: InsertionResult, seeds: Array) -> dict[str, Any]:
@@ -189,7 +205,7 @@ def needle_task(spec: dict[str, Any]) -> dict[str, Any]:
     simulation)
     """
     sc_json = json.dumps(spec["scenario"], sort_keys=True)
-    problem = _problem(sc_json)
+    problem = _problem(sc_json, spec["seeds_mm"])
     opt = Scenario.model_validate(spec["scenario"]).optimizer
     seeds = np.asarray(spec["seeds_mm"], np.float64)
 

@@ -112,7 +112,10 @@ def graded_axis(
     lo, hi = max(0.0, lo), min(length, hi)
     if hi - lo < h_fine:
         return np.linspace(0.0, length, int(max(1, np.rint(length / min(h_fine, h_coarse)))) + 1)
-    inner = np.linspace(lo, hi, int(max(1, np.rint((hi - lo) / h_fine))) + 1)
+    # an even number of band cells: the band's centre (the needle line) is a lattice plane at
+    # every refinement, so refining does not move the needle between nodes and cell centres
+    k_in = 2 * int(max(1, np.rint(0.5 * (hi - lo) / h_fine)))
+    inner = np.linspace(lo, hi, k_in + 1)
     h_in = (hi - lo) / (inner.size - 1)
 
     def side(extent: float) -> NDArray[np.float64]:
