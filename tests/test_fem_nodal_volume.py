@@ -26,12 +26,15 @@ def two_material_mesh():
     return TetMesh(mesh.nodes, mesh.tets, regions=regions, node_sets=mesh.node_sets)
 
 
+@pytest.mark.parametrize("beta", [0.0, None, 0.3, 1.0])
 @pytest.mark.parametrize("law", [NeoHookean, LinearElastic])
-def test_force_is_energy_gradient_and_tangent_is_force_derivative(two_material_mesh, law, rng):
+def test_force_is_energy_gradient_and_tangent_is_force_derivative(
+    two_material_mesh, law, beta, rng
+):
     mesh = two_material_mesh
     lam = np.where(mesh.regions == 1, 0.98, 0.33)
     mu = np.where(mesh.regions == 1, 0.0201, 0.0067)
-    asm = NodalVolumeAssembler(mesh.nodes, mesh.tets, law(lam=lam, mu=mu))
+    asm = NodalVolumeAssembler(mesh.nodes, mesh.tets, law(lam=lam, mu=mu), stabilization=beta)
     u = rng.normal(scale=0.2, size=3 * mesh.n_nodes)
     d = rng.normal(size=u.size)
     eps = 1e-6
@@ -125,7 +128,10 @@ def tube_inner_displacement(element, nu, nr=4, nt=8):
     return float(ur.mean()), lame_tube_inner_displacement(p, 10.0, 20.0, young, nu)
 
 
-def test_no_volumetric_locking_at_nu_049():
+def test_no_volumetric_locking_at_nu_049(monkeypatch):
+    import needleplan.fem.nodal_volume as nv
+
+    monkeypatch.setattr(nv, "STABILIZATION", 0.0)  # the pure nodal average
     plain, exact = tube_inner_displacement("linear_tet", 0.49)
     nodal, _ = tube_inner_displacement("nodal_volume_tet", 0.49)
     err_plain = abs(plain - exact) / exact
@@ -133,6 +139,15 @@ def test_no_volumetric_locking_at_nu_049():
     assert plain < exact  # locking: too stiff
     assert err_nodal < 0.05
     assert err_nodal < err_plain / 3
+
+
+def test_default_stabilization_keeps_most_of_the_locking_away():
+    """beta = 0.2 (the default) on an 8x16 tube: within 4 %, and under half plain tets' error."""
+    plain, exact = tube_inner_displacement("linear_tet", 0.49, nr=8, nt=16)
+    blend, _ = tube_inner_displacement("nodal_volume_tet", 0.49, nr=8, nt=16)
+    err_plain, err_blend = abs(plain - exact) / exact, abs(blend - exact) / exact
+    assert err_blend < 0.04
+    assert err_blend < 0.5 * err_plain
 
 
 def test_both_elements_agree_without_locking_at_nu_03():
@@ -144,7 +159,23 @@ def test_both_elements_agree_without_locking_at_nu_03():
 
 
 def test_mesh_refinement_converges_nodal_volume_tube():
-    """Error falls under refinement (halving the element size at least halves it)."""
+    """Error falls under refinement (halving the element size at least halves it; beta 0.2)."""
     coarse, exact = tube_inner_displacement("nodal_volume_tet", 0.49, nr=2, nt=4)
     fine, _ = tube_inner_displacement("nodal_volume_tet", 0.49, nr=4, nt=8)
     assert abs(fine - exact) < 0.5 * abs(coarse - exact)
+
+
+def test_full_stabilization_is_the_plain_linear_tet(two_material_mesh, rng):
+    """beta = 1 puts the whole volumetric energy back on the elements: plain linear tets."""
+    mesh = two_material_mesh
+    law = NeoHookean(lam=np.where(mesh.regions == 1, 0.98, 0.33), mu=0.0067)
+    blend = NodalVolumeAssembler(mesh.nodes, mesh.tets, law, stabilization=1.0)
+    plain = npl.fem.Assembler(mesh.nodes, mesh.tets, law)
+    u = rng.normal(scale=0.2, size=3 * mesh.n_nodes)
+    f1, K1 = blend.force_and_tangent(u)
+    f0, K0 = plain.force_and_tangent(u)
+    assert np.abs(f1 - f0).max() <= 1e-12 * np.abs(f0).max()
+    assert abs(K1 - K0).max() <= 1e-12 * abs(K0).max()
+    assert blend.strain_energy(u) == pytest.approx(plain.strain_energy(u), rel=1e-12)
+    with pytest.raises(ValueError, match="stabilization"):
+        NodalVolumeAssembler(mesh.nodes, mesh.tets, law, stabilization=1.5)

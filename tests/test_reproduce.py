@@ -43,6 +43,8 @@ def reduced(tmp_path_factory):
             "simulation.step_mm=2",
             "--no-paper-resolution",
             "--no-robustness",
+            "--set",
+            "optimizer.adaptive_damping=true",  # the damped variant beside the paper's rule
         ],
     )
     assert res.exit_code == 0, res.output
@@ -75,9 +77,6 @@ def test_reduced_reproduce_writes_the_report(reduced):
         assert s["robustness"] is None
         assert s["mesh_nodes"] > 0
         assert s["last_error_mm"] < s["first_error_mm"]
-        # the planner removes most of the error (a straight needle cannot pass exactly through
-        # displaced targets that are not collinear: on this coarse mesh about 1 mm remains)
-        assert s["last_error_mm"] < 0.2 * s["first_error_mm"]
         assert s["iterations"] == len(s["history"])
         assert s["insertion_point"][1] == pytest.approx(70.0)
         # the plan is a simulated pose: the last one when converged, else the best one
@@ -86,6 +85,11 @@ def test_reduced_reproduce_writes_the_report(reduced):
         assert s["last_error_mm"] == pytest.approx(plan_error)
     assert [s["set"] for s in data["linear"]] == [5, 9]
     assert [s["set"] for s in data["paper_rule"]] == [5, 9]  # the undamped comparison
+    for p in data["paper_rule"]:
+        # the paper's rule (the default) removes most of the error (a straight needle cannot
+        # pass exactly through displaced targets that are not collinear: about 1 mm remains on
+        # this coarse mesh); the damped variant above may stall before that
+        assert p["converged"] and p["last_error_mm"] < 0.2 * p["first_error_mm"]
     assert "(d) The paper's exact update" in (out / "comparison.md").read_text()
     assert data["nelder_mead"][0]["n_simulations"] <= 9
     assert data["paper_resolution"] is None
@@ -125,7 +129,15 @@ def test_reduced_reproduce_writes_the_report(reduced):
 def _tiny(element_size_mm):
     from needleplan.scenario import load_scenario
 
-    return load_scenario(None, [f"mesh.element_size_mm={element_size_mm}", "simulation.step_mm=2"])
+    # the damped variant, so that the paper's rule runs as a separate comparison
+    return load_scenario(
+        None,
+        [
+            f"mesh.element_size_mm={element_size_mm}",
+            "simulation.step_mm=2",
+            "optimizer.adaptive_damping=true",
+        ],
+    )
 
 
 def test_paper_preset_is_the_13_mm_phantom_whatever_the_element_size():
@@ -223,3 +235,14 @@ def test_reproduce_runs_a_second_resolution_that_simulates_the_same_only_once():
     text = table2_markdown(data)
     assert "default resolution, which is the paper's resolution" in text
     assert text.count("### Table II") == 1
+
+
+def test_undamped_default_runs_the_paper_rule_once(tmp_path):
+    """Without damping (the default) the scenario's method is the paper's rule: no duplicate."""
+    from needleplan.experiments.reproduce import build_tasks
+    from needleplan.scenario import load_scenario
+
+    sc = load_scenario(None, ["mesh.element_size_mm=25"])
+    assert sc.optimizer.adaptive_damping is False
+    tasks = build_tasks(sc, [5, 9], [], False, 8)
+    assert sorted((t.set_id, t.method) for t in tasks) == [(5, "linefit"), (9, "linefit")]

@@ -51,6 +51,8 @@ class Tissue:
     element : ``"nodal_volume_tet"`` (volume change averaged at the nodes, no volumetric
         locking) or ``"linear_tet"`` (plain P1, the paper's); see
         :mod:`needleplan.fem.nodal_volume`
+    stabilization : share of the element-wise volumetric energy in the nodal-volume element
+        (None: :data:`needleplan.fem.nodal_volume.STABILIZATION`; ignored by linear tets)
     """
 
     mesh: TetMesh
@@ -58,6 +60,7 @@ class Tissue:
     fixed_nodes: NDArray[np.int64]
     supports: NodalConstraints | None = None
     element: str = "linear_tet"
+    stabilization: float | None = None
 
     def __post_init__(self) -> None:
         fixed = np.unique(as_index_array(self.fixed_nodes, "fixed_nodes").reshape(-1))
@@ -242,7 +245,9 @@ class RunState:
         self.n = mesh.n_nodes
         self.u = np.zeros((self.n, 3))
         self.f = np.zeros((self.n, 3))  # dead loads of the last converged state
-        self.asm = make_assembler(self.X, self.tets, tissue.material, tissue.element)
+        self.asm = make_assembler(
+            self.X, self.tets, tissue.material, tissue.element, tissue.stabilization
+        )
         self.p = pose.insertion_point
         self.v = pose.direction
         self.supports = tissue.support_constraints()

@@ -198,6 +198,9 @@ class MaterialConfig(_Model):
 
     model: Literal["neo-hookean", "linear"] = "neo-hookean"
     element: Literal["nodal_volume_tet", "linear_tet"] = "nodal_volume_tet"
+    # nodal_volume_tet: share of the element-wise volumetric energy (0 = pure nodal average,
+    # 1 = plain linear tets); see needleplan.fem.nodal_volume.STABILIZATION
+    volumetric_stabilization: Annotated[float, Field(ge=0, le=1)] = 0.2
     regions: dict[str, RegionMaterial] = {
         "surrounding": RegionMaterial(label=0, lambda_MPa=0.33, mu_MPa=0.0067),
         "prostate": RegionMaterial(label=1, lambda_MPa=0.98, mu_MPa=0.0201),
@@ -426,7 +429,7 @@ class OptimizerConfig(_Model):
     min_step_mm: NonNegFloat = 0.1
     min_step_deg: NonNegFloat = 0.1
     front_y_mm: float | None = None  # insertion surface y = front_y_mm (default: the mesh's max y)
-    adaptive_damping: bool = True  # halve the step when it reverses (beyond the paper)
+    adaptive_damping: bool = False  # halve the step when it reverses (beyond the paper)
 
 
 class OutputConfig(_Model):
@@ -565,7 +568,14 @@ class Scenario(_Model):
         mesh = self.load_mesh(base_dir)
         self.check_work(mesh)
         fixed, supports = self.supports.build(mesh)
-        tissue = Tissue(mesh, self.material.build(mesh), fixed, supports, self.material.element)
+        tissue = Tissue(
+            mesh,
+            self.material.build(mesh),
+            fixed,
+            supports,
+            self.material.element,
+            self.material.volumetric_stabilization,
+        )
         fields = {
             "insertion_point": "needle.insertion_point_mm",
             "heading": "needle.yaw_deg, needle.pitch_deg",

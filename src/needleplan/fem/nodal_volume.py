@@ -36,6 +36,19 @@ from needleplan.fem.materials import Material
 Array = NDArray[np.float64]
 
 
+#: [choice] Default share ``beta`` of the element-wise volumetric energy blended into the
+#: nodal average: ``Pi_vol = (1 - beta) sum_g V_g lambda_g / 2 theta_g^2 + beta sum_e V_e
+#: lambda_e / 2 theta_e^2`` (beta = 1: plain linear tets). The pure nodal average (beta = 0)
+#: leaves element-level volume modes restrained by the shear modulus alone, and on meshes
+#: graded along the needle these spurious modes let the tissue around the needle sink: set 5,
+#: 2624-node band mesh, contact radius 10 mm, error 28.7 / 17.9 / 12.1 / 9.1 mm for beta =
+#: 0 / 0.05 / 0.2 / 1, the needle-line material 8.6 / 4.9 / 2.5 / 0.7 mm below the needle.
+#: Lame's tube at nu = 0.49 (4x8 and 8x16 cells) is off by 3.2 / 0.8 % at beta = 0, 8.4 /
+#: 2.6 % at beta = 0.2 and 16.5 / 7.3 % for plain tets: 0.2 keeps half the locking away
+#: and restrains the spurious modes (docs/convergence.md, section 4).
+STABILIZATION = 0.2
+
+
 class NodalVolumeAssembler(Assembler):
     """Assembler of the averaged-nodal-volume linear tet (same interface as :class:`Assembler`).
 
@@ -49,8 +62,18 @@ class NodalVolumeAssembler(Assembler):
         A law that provides :meth:`Material.volumetric_measure` (neo-Hookean, linear).
     """
 
-    def __init__(self, nodes: Array, tets: NDArray[np.int64], material: Material) -> None:
+    def __init__(
+        self,
+        nodes: Array,
+        tets: NDArray[np.int64],
+        material: Material,
+        stabilization: float | None = None,
+    ) -> None:
         super().__init__(nodes, tets, material)
+        beta = STABILIZATION if stabilization is None else float(stabilization)
+        if not 0.0 <= beta <= 1.0:
+            raise ValueError(f"stabilization must lie in [0, 1], got {stabilization!r}")
+        self.beta = beta
         self._zero = np.zeros_like(self.lam)
         # groups: (node, material) pairs
         _, material_id = np.unique(self.lam, return_inverse=True)
@@ -99,9 +122,15 @@ class NodalVolumeAssembler(Assembler):
             self.group_volume
         )
 
-    def _element_pressure(self, theta_g: Array) -> Array:
-        """Mean nodal pressure lambda_g theta_g over each element's corners (m,) MPa."""
-        return (self.group_lam * theta_g)[self.corner_group].mean(axis=1)
+    def _element_pressure(self, theta_g: Array, theta: Array) -> Array:
+        """Element pressure (m,) MPa: the blend ``(1 - beta) pbar_e + beta lambda_e theta_e``.
+
+        ``pbar_e`` is the mean nodal pressure ``lambda_g theta_g`` over the element's corners.
+        """
+        pbar = (self.group_lam * theta_g)[self.corner_group].mean(axis=1)
+        if self.beta == 0.0:
+            return pbar
+        return (1.0 - self.beta) * pbar + self.beta * self.lam * theta
 
     # ------------------------------------------------------------------ global quantities
     def internal_force(self, u: Array) -> Array:
@@ -109,7 +138,7 @@ class NodalVolumeAssembler(Assembler):
         F = self.deformation_gradient(u)
         f, _ = self.material.element_kernels(F, self.G, self._zero, self.mu, want_tangent=False)
         theta, dtheta, _ = self.material.volumetric_measure(F, self.G, want_second=False)
-        pbar = self._element_pressure(self._average(theta))
+        pbar = self._element_pressure(self._average(theta), theta)
         fe = ((f + pbar[:, None, None] * dtheta) * self.V[:, None, None]).reshape(-1, 12)
         return np.bincount(self.element_dofs.ravel(), weights=fe.ravel(), minlength=self.n_dofs)
 
@@ -122,12 +151,17 @@ class NodalVolumeAssembler(Assembler):
             F, self.G, want_second=self.material.nonlinear
         )
         theta_g = self._average(theta)
-        pbar = self._element_pressure(theta_g)
+        pbar = self._element_pressure(theta_g, theta)
         fe = ((f + pbar[:, None, None] * dtheta) * self.V[:, None, None]).reshape(-1, 12)
         force = np.bincount(self.element_dofs.ravel(), weights=fe.ravel(), minlength=self.n_dofs)
         Ke = K.reshape(-1, 144)
         if d2 is not None:
             Ke = Ke + pbar[:, None] * d2.reshape(-1, 144)
+        if self.beta > 0.0:
+            g = dtheta.reshape(-1, 12)
+            Ke = Ke + (self.beta * self.lam)[:, None] * np.einsum("ei,ej->eij", g, g).reshape(
+                -1, 144
+            )
         Ke = Ke * self.V[:, None]
         data = np.bincount(self._coo_to_csr, weights=Ke.ravel(), minlength=self._nnz)
         local = sp.csr_matrix(
@@ -138,7 +172,7 @@ class NodalVolumeAssembler(Assembler):
         B = sp.csr_matrix(
             (b_data, self._b_indices, self._b_indptr), shape=(self.n_groups, self.n_dofs)
         )
-        scale = sp.diags(self.group_lam / self.group_volume)
+        scale = sp.diags((1.0 - self.beta) * self.group_lam / self.group_volume)
         coupling = (B.T @ (scale @ B)).tocsr()
         return force, (local + coupling).tocsr()
 
@@ -148,14 +182,16 @@ class NodalVolumeAssembler(Assembler):
         dev = float(np.dot(self.material.energy_density(F, self._zero, self.mu), self.V))
         theta, _, _ = self.material.volumetric_measure(F, self.G, want_second=False)
         theta_g = self._average(theta)
-        return dev + float(np.sum(0.5 * self.group_lam * self.group_volume * theta_g**2))
+        nodal = float(np.sum(0.5 * self.group_lam * self.group_volume * theta_g**2))
+        element = float(np.sum(0.5 * self.lam * self.V * theta**2))
+        return dev + (1.0 - self.beta) * nodal + self.beta * element
 
     def cauchy_stress(self, u: Array) -> Array:
         """Element Cauchy stress (m, 3, 3) MPa: deviatoric part plus the averaged pressure."""
         F = self.deformation_gradient(u)
         sigma = self.material.cauchy_stress(F, self._zero, self.mu)
         theta, _, _ = self.material.volumetric_measure(F, self.G, want_second=False)
-        pbar = self._element_pressure(self._average(theta))
+        pbar = self._element_pressure(self._average(theta), theta)
         return sigma + pbar[:, None, None] * np.eye(3)
 
 
@@ -164,11 +200,20 @@ ELEMENTS = {"linear_tet": Assembler, "nodal_volume_tet": NodalVolumeAssembler}
 
 
 def make_assembler(
-    nodes: Array, tets: NDArray[np.int64], material: Material, element: str = "linear_tet"
+    nodes: Array,
+    tets: NDArray[np.int64],
+    material: Material,
+    element: str = "linear_tet",
+    stabilization: float | None = None,
 ) -> Assembler:
-    """The assembler of the named element formulation (``linear_tet`` or ``nodal_volume_tet``)."""
+    """The assembler of the named element formulation (``linear_tet`` or ``nodal_volume_tet``).
+
+    ``stabilization`` is the nodal-volume element's ``beta`` (None: :data:`STABILIZATION`).
+    """
     try:
         cls = ELEMENTS[element]
     except KeyError:
         raise ValueError(f"unknown element {element!r}; known: {sorted(ELEMENTS)}") from None
+    if cls is NodalVolumeAssembler:
+        return NodalVolumeAssembler(nodes, tets, material, stabilization)
     return cls(nodes, tets, material)
