@@ -155,3 +155,18 @@ def test_a_needle_on_the_mirror_plane_stays_on_it(problem):
     """The phantom is mirror-symmetric about x = 45 and the needle runs in that plane."""
     res = simulate_insertion(problem.tissue, problem.pose, problem.law, problem.targets, embedded())
     np.testing.assert_allclose(res.targets_final[:, 0], 45.0, atol=1e-9)
+
+
+def test_stick_slip_passes_settle_after_puncture():
+    """The shares-friction fixed point after puncture settles (relaxed passes), every step.
+
+    Its slope is about -0.7 there: plain iteration oscillated through every allowed pass. The
+    consistency of each step's friction (2 % of the shares) is reached well within the limit.
+    """
+    sc = load_scenario(None, ["needle.depth_mm=10", "output.time_series=false"])  # the default
+    p = sc.build()
+    res = simulate_insertion(p.tissue, p.pose, p.law, p.targets, p.settings)
+    assert res.puncture_depth_mm is not None and res.puncture_depth_mm < 10
+    assert not any(s.state_limit_hit for s in res.steps)
+    # without the relaxation: 12 (the limit) and 7 passes at the two steps after puncture
+    assert max(s.state_iterations for s in res.steps) <= 5
