@@ -5,7 +5,7 @@ refactoring whenever the residual falls less than ``newton_reuse_ratio`` per ite
 run the set-5 insertion to ``--depth`` mm on the given mesh, with each installed solver.
 
 ``python benchmarks/bench_krylov.py [--repeats 1] [--depth 20] [--mesh band|default]``
--> results/bench_krylov.{json,md}
+-> results/bench_krylov_<mesh>.{json,md}
 """
 
 import argparse
@@ -75,5 +75,7 @@ if __name__ == "__main__":
         )
         + " mm.",
     ]
-    write_results("bench_krylov", {"mesh": args.mesh, "depth_mm": args.depth, "rows": rows}, md)
+    write_results(
+        f"bench_krylov_{args.mesh}", {"mesh": args.mesh, "depth_mm": args.depth, "rows": rows}, md
+    )
     print("\n".join(md))
