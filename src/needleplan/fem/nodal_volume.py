@@ -45,7 +45,9 @@ Array = NDArray[np.float64]
 #: 0 / 0.05 / 0.2 / 1, the needle-line material 8.6 / 4.9 / 2.5 / 0.7 mm below the needle.
 #: Lame's tube at nu = 0.49 (4x8 and 8x16 cells) is off by 3.2 / 0.8 % at beta = 0, 8.4 /
 #: 2.6 % at beta = 0.2 and 16.5 / 7.3 % for plain tets: 0.2 keeps half the locking away
-#: and restrains the spurious modes (docs/convergence.md, section 4).
+#: and restrains the sinking on 5-6 mm band cells. On 3.3 mm band cells the tissue sinks by
+#: 6.5 mm even at beta = 0.2; whether that is spurious or physical is open
+#: (docs/convergence.md, section 4).
 STABILIZATION = 0.2
 
 
