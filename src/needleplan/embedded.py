@@ -149,6 +149,11 @@ class EmbeddedInsertion(RunState):
         self.anchor = np.concatenate([self.anchor, anchors])
         self.direction = np.concatenate([self.direction, np.ones(len(anchors))])
 
+    def _tissue_at_tip(self, depth: float) -> sp.csr_matrix:
+        """Mollifier weights (1, n) of the tissue where the tip is now (the cutting force's)."""
+        tip_ref, _ = self._reference_points((self.p + depth * self.v)[None, :])
+        return mollified_weights(self.reference_locator, tip_ref, self.radius, self.n)
+
     def check_path(self) -> None:
         """Refuse a needle whose straight path leaves the undeformed tissue before its depth."""
         s = np.arange(self.spacing, self.pose.depth_mm + 1e-9, self.spacing)
@@ -223,6 +228,8 @@ class EmbeddedInsertion(RunState):
         """Advance the tip to ``depth`` (by ``delta``) mm and reach equilibrium and states."""
         st = self.settings
         withdrawing = delta < 0
+        # the predicted end-of-step configuration: the last step's motion repeated
+        predicted = 2.0 * self.u - self.u_prev
         if withdrawing:
             # the tip retracts: no cutting, and stations it passes leave the needle
             self.cut_weights = None
@@ -237,19 +244,12 @@ class EmbeddedInsertion(RunState):
             if j_end > self.born:
                 s = self.spacing * np.arange(self.born + 1, j_end + 1)
                 pts = self.p + s[:, None] * self.v
-                ref, inside = self._reference_points(
-                    pts, skip_outside=True, u=2.0 * self.u - self.u_prev
-                )
+                ref, inside = self._reference_points(pts, skip_outside=True, u=predicted)
                 if ref.shape[0]:
                     self._add_stations(ref, NodeState.SLIP, s[inside])
                 self.born = j_end
-            tip_ref, _ = self._reference_points((self.p + depth * self.v)[None, :])
-            self.cut_weights = mollified_weights(
-                self.reference_locator, tip_ref, self.radius, self.n
-            )
+            self.cut_weights = self._tissue_at_tip(depth)
         self.anchor[self.state == NodeState.STUCK] += delta
-        # shares first taken in the predicted end-of-step configuration (last motion repeated)
-        predicted = 2.0 * self.u - self.u_prev
         self.u_prev = self.u.copy()
         start_axial = self.axial(self.mean_positions(self.u))
         frozen = np.zeros(self.state.size, dtype=bool)
@@ -258,7 +258,7 @@ class EmbeddedInsertion(RunState):
         passes = 0
         reaction = np.zeros((self.n, 3))
         forces = np.zeros((self.n, 3))
-        shares_used = self.shares(predicted, depth)
+        shares_used = self.shares(predicted, depth)  # first taken in the predicted configuration
         previous: tuple[Array, Array] | None = None  # (shares used, shares found) last pass
         for passes in range(1, st.max_state_iterations + 1):  # noqa: B007
             A, b, forces = self.coupling(depth, shares_used)
@@ -331,10 +331,7 @@ class EmbeddedInsertion(RunState):
                 # the cut starts where the indented surface is now
                 entry = float(axial_now[self.state == NodeState.TIP].min())
                 self.born = max(self.born, int(np.floor(entry / self.spacing + 1e-9)))
-                tip_ref, _ = self._reference_points((self.p + depth * self.v)[None, :])
-                self.cut_weights = mollified_weights(
-                    self.reference_locator, tip_ref, self.radius, self.n
-                )
+                self.cut_weights = self._tissue_at_tip(depth)
             restick = changed & (new == NodeState.STUCK)
             self.anchor[restick] = axial_now[restick]
             slips = changed & (new == NodeState.SLIP)
