@@ -170,3 +170,31 @@ def test_stick_slip_passes_settle_after_puncture():
     assert not any(s.state_limit_hit for s in res.steps)
     # without the relaxation: 12 (the limit) and 7 passes at the two steps after puncture
     assert max(s.state_iterations for s in res.steps) <= 5
+
+
+@pytest.mark.slow
+def test_the_cut_stays_on_the_needle_on_a_mesh_that_resolves_the_contact_ball():
+    """The needle holds the tissue it cut through on its line (the normal ball is its radius).
+
+    On 2 mm cells around the needle a 6 mm contact ball is resolved. With one ball for all
+    components only the ball's mean is held and its core, the cut, drifts off the needle (the
+    single-ball model: 0.08 mm on average here, 4 mm on the 2.5 mm band of docs/convergence.md).
+    With the needle's radius for the normal components the cut stays within the penalty gap.
+    """
+    from needleplan.needle.targets import MaterialPoints
+
+    band = ["mesh.band={half_width_mm=4,element_size_mm=2}", "mesh.axial_element_size_mm=10"]
+    p = load_scenario(None, [*FAST, *band, "needle.depth_mm=30"]).build()
+    off_axis = {}
+    for normal in (None, 0.635):
+        settings = embedded(contact_radius_mm=6.0, normal_contact_radius_mm=normal)
+        res = simulate_insertion(p.tissue, p.pose, p.law, p.targets, settings)
+        cut = MaterialPoints(res.cut_reference_mm)
+        cut.locate(p.tissue.mesh.nodes, p.tissue.mesh.tets)
+        assert len(res.cut_reference_mm) > 40  # a station every 0.5 mm of the cut
+        x = cut.positions(p.tissue.mesh.nodes + res.displacement, p.tissue.mesh.tets)
+        rel = x - p.pose.insertion_point
+        normal_part = rel - (rel @ p.pose.direction)[:, None] * p.pose.direction
+        off_axis[normal] = np.linalg.norm(normal_part, axis=1)
+    assert off_axis[0.635].max() < 0.05
+    assert off_axis[None].mean() > 5 * off_axis[0.635].mean()

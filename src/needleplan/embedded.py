@@ -5,10 +5,15 @@ slipping); on a coarse mesh only a handful of nodes ever touch the needle and ev
 changes with the mesh. Here the needle touches the tissue through **contact stations**, material
 points of the cut placed every ``station_spacing_mm`` along the needle as the tip passes them:
 
-* a station is the mollified position (:mod:`needleplan.fem.mollifier`, radius
-  ``contact_radius_mm``) of the tissue around the point where the tip cut through, fixed in the
-  reference configuration for the rest of the insertion (the mesh is never modified, so targets
-  and stations never drift);
+* a station is the mollified position (:mod:`needleplan.fem.mollifier`) of the tissue around
+  the point where the tip cut through, fixed in the reference configuration for the rest of the
+  insertion (the mesh is never modified, so targets and stations never drift). Its axial
+  component is the mean over a ball of ``contact_radius_mm`` (the zone the needle drags: the
+  axial holding, the friction and the cutting force act there), its normal components the mean
+  over a ball of ``normal_contact_radius_mm`` (by default the needle's own radius): the needle
+  holds the tissue it cut through on its line. With one ball for both, the ball's mean stays on
+  the needle while its core, the cut itself, drifts off it once the mesh resolves the ball
+  (4 mm at 2.5 mm cells, docs/convergence.md);
 * a ``STUCK`` station moves with the needle: a penalty spring (``contact_stiffness_N_per_mm2``
   times the spacing) holds its three components at its anchor on the needle, until the axial
   force exceeds the static threshold times the station's share of the embedded length;
@@ -87,11 +92,15 @@ class EmbeddedInsertion(RunState):
         self.u_prev = np.zeros((self.n, 3))  # displacement one step earlier (predictor)
         self.Q = np.eye(3) - np.outer(self.v, self.v)
         self.radius = settings.contact_radius_mm
+        r_n = settings.normal_contact_radius_mm
+        self.normal_radius = self.radius if r_n is None else r_n
+        self.P_axial = np.outer(self.v, self.v)
         self.spacing = settings.station_spacing_mm
         self.k_station = settings.contact_stiffness_N_per_mm2 * self.spacing
         self.reference_locator = PointLocator(self.X, self.tets)
         # stations
-        self.W = sp.csr_matrix((0, self.n))
+        self.W = sp.csr_matrix((0, self.n))  # axial weights (ball of the contact radius)
+        self.Wn = self.W  # normal weights (ball of the normal radius; W itself if the same)
         self.centres = np.zeros((0, 3))  # reference centres of the stations, mm
         self.state = np.zeros(0, dtype=np.int64)
         self.anchor = np.zeros(0)  # needle coordinate of STUCK/TIP stations, mm
@@ -101,8 +110,15 @@ class EmbeddedInsertion(RunState):
 
     # ------------------------------------------------------------------ helpers
     def mean_positions(self, u: Array) -> Array:
-        """Mollified current positions (k, 3) mm of the stations."""
-        return self.W @ (self.X + u)
+        """Mollified current positions (k, 3) mm of the stations.
+
+        The axial component is the mean over the contact radius, the normal components the
+        mean over the normal radius.
+        """
+        x = self.X + u
+        if self.Wn is self.W:
+            return self.W @ x
+        return (self.W @ x) @ self.P_axial + (self.Wn @ x) @ self.Q
 
     def axial(self, x: Array) -> Array:
         """Needle coordinates (k,) mm of points x (k, 3)."""
@@ -143,7 +159,15 @@ class EmbeddedInsertion(RunState):
 
     def _add_stations(self, reference_points: Array, state: int, anchors: Array) -> None:
         W_new = mollified_weights(self.reference_locator, reference_points, self.radius, self.n)
+        split = self.normal_radius != self.radius
+        if split:
+            Wn_new = mollified_weights(
+                self.reference_locator, reference_points, self.normal_radius, self.n
+            )
+            self.Wn = sp.vstack([self.Wn, Wn_new]).tocsr()
         self.W = sp.vstack([self.W, W_new]).tocsr()
+        if not split:
+            self.Wn = self.W
         self.centres = np.concatenate([self.centres, reference_points])
         self.state = np.concatenate([self.state, np.full(len(anchors), state, dtype=np.int64)])
         self.anchor = np.concatenate([self.anchor, anchors])
@@ -186,16 +210,19 @@ class EmbeddedInsertion(RunState):
         A = sp.csr_matrix((3 * self.n, 3 * self.n))
         b = np.zeros(3 * self.n)
         forces = np.zeros((self.n, 3))
-        WX = self.W @ self.X
         anchor = np.where(self.state == NodeState.TIP, depth, self.anchor)
         goal = self.p + anchor[:, None] * self.v  # (k, 3)
-        for sel, P in ((held3, np.eye(3)), (slip, self.Q)):
+        if self.Wn is self.W:
+            terms = [(held3, self.W, np.eye(3)), (slip, self.W, self.Q)]
+        else:  # axial rows on the contact ball, normal rows on the normal ball
+            terms = [(held3, self.W, self.P_axial), (held3 | slip, self.Wn, self.Q)]
+        for sel, W, P in terms:
             if not sel.any():
                 continue
-            Ws = self.W[np.flatnonzero(sel)]
+            Ws = W[np.flatnonzero(sel)]
             A = A + self.k_station * sp.kron(Ws.T @ Ws, P, format="csr")
             # b = k sum_j w_j (x) P (goal_j - W_j X)
-            rhs = (goal[sel] - WX[sel]) @ P.T  # (s, 3)
+            rhs = (goal[sel] - Ws @ self.X) @ P.T  # (s, 3)
             b += self.k_station * (Ws.T @ rhs).reshape(-1)
         if slip.any():
             fr = self.law.kinetic_N_per_mm * shares[slip] * self.direction[slip]

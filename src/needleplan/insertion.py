@@ -99,7 +99,11 @@ class InsertionSettings:
     interaction : ``"embedded"`` (contact stations on the cut, independent of the mesh, see
         :mod:`needleplan.embedded`) or ``"nodal"`` (the paper's: mesh nodes on the needle, the
         node nearest the tip relocated onto it)
-    contact_radius_mm : radius of the mollified tissue point of an embedded contact, mm
+    contact_radius_mm : radius of the mollified tissue point of an embedded contact: the
+        ball over which the axial coupling, the friction and the cutting force act, mm
+    normal_contact_radius_mm : radius over which the needle holds the tissue in its normal
+        directions, mm: by default an 18 G needle's radius; None: ``contact_radius_mm`` (the
+        single-ball model); see :mod:`needleplan.embedded`
     station_spacing_mm : distance between embedded contact stations along the needle, mm
     contact_stiffness_N_per_mm2 : penalty stiffness of the embedded contact per mm of needle
     """
@@ -115,6 +119,7 @@ class InsertionSettings:
     keep_frames: bool = False
     interaction: str = "embedded"
     contact_radius_mm: float = 5.0
+    normal_contact_radius_mm: float | None = 0.635
     station_spacing_mm: float = 0.5
     contact_stiffness_N_per_mm2: float = 2.0
 
@@ -125,6 +130,9 @@ class InsertionSettings:
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be > 0, got {value!r}")
+        r_n = self.normal_contact_radius_mm
+        if r_n is not None and not (np.isfinite(r_n) and r_n > 0):
+            raise ValueError(f"normal_contact_radius_mm must be > 0, got {r_n!r}")
         if not (np.isfinite(self.step_mm) and self.step_mm > 0):
             raise ValueError(f"step_mm must be > 0, got {self.step_mm!r}")
         if self.max_state_iterations < 1:
@@ -191,6 +199,8 @@ class InsertionResult:
     frames : per-step states when requested
     target_reference_drift_mm : (k,) how far each target's reference (material) position moved
         during the insertion (mesh adaptation of the nodal model; zero for the embedded one)
+    cut_reference_mm : (c, 3) reference (material) positions of the embedded needle's contact
+        stations, the tissue the tip cut through, in birth order ((0, 3) for the nodal model)
     """
 
     pose: NeedlePose
@@ -205,6 +215,7 @@ class InsertionResult:
     puncture_depth_mm: float | None
     frames: list[StepState] = field(default_factory=list)
     target_reference_drift_mm: Array = field(default_factory=lambda: np.zeros(0))
+    cut_reference_mm: Array = field(default_factory=lambda: np.zeros((0, 3)))
 
     @property
     def max_force_N(self) -> float:
@@ -553,6 +564,7 @@ def result_of(
         puncture_depth_mm=run.puncture_depth,
         frames=frames or [],
         target_reference_drift_mm=np.linalg.norm(run.targets.reference - reference_initial, axis=1),
+        cut_reference_mm=np.array(getattr(run, "centres", np.zeros((0, 3))), dtype=np.float64),
     )
 
 

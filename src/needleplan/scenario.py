@@ -323,6 +323,12 @@ class InteractionConfig(_Model):
 
     model: Literal["embedded", "nodal"] = "embedded"
     contact_radius_mm: Annotated[float, Field(gt=0, le=50, allow_inf_nan=False)] = 5.0
+    # the ball over which the needle holds the tissue in its normal directions: "needle"
+    # (half of needle.diameter_mm), a radius in mm, or "contact" (contact_radius_mm: the
+    # single-ball model, whose core drifts off the needle on fine meshes)
+    normal_contact_radius_mm: (
+        Annotated[float, Field(gt=0, le=50, allow_inf_nan=False)] | Literal["needle", "contact"]
+    ) = "needle"
     station_spacing_mm: Annotated[float, Field(gt=0, le=20, allow_inf_nan=False)] = 0.5
     contact_stiffness_N_per_mm2: PositiveFloat = 2.0
     static_friction_N_per_mm: NonNegFloat = 0.4
@@ -383,13 +389,21 @@ class SimulationConfig(_Model):
         return v
 
     def settings(
-        self, keep_frames: bool = False, interaction: InteractionConfig | None = None
+        self,
+        keep_frames: bool = False,
+        interaction: InteractionConfig | None = None,
+        needle_radius_mm: float = 0.635,
     ) -> InsertionSettings:
         """The InsertionSettings (with the contact model of ``interaction``)."""
         ic = interaction or InteractionConfig()
+        r_n = ic.normal_contact_radius_mm
+        normal_radius = (
+            needle_radius_mm if r_n == "needle" else None if r_n == "contact" else float(r_n)
+        )
         return InsertionSettings(
             interaction=ic.model,
             contact_radius_mm=ic.contact_radius_mm,
+            normal_contact_radius_mm=normal_radius,
             station_spacing_mm=ic.station_spacing_mm,
             contact_stiffness_N_per_mm2=ic.contact_stiffness_N_per_mm2,
             step_mm=self.step_mm,
@@ -594,7 +608,9 @@ class Scenario(_Model):
             needle=self.needle.needle(),
             law=self.interaction.law(),
             targets=np.array(self.targets.points_mm, dtype=np.float64),
-            settings=self.simulation.settings(keep_frames, self.interaction),
+            settings=self.simulation.settings(
+                keep_frames, self.interaction, needle_radius_mm=self.needle.diameter_mm / 2
+            ),
         )
 
 
