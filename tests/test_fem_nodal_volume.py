@@ -141,8 +141,11 @@ def test_no_volumetric_locking_at_nu_049(monkeypatch):
     assert err_nodal < err_plain / 3
 
 
-def test_default_stabilization_keeps_most_of_the_locking_away():
-    """beta = 0.2 (the default) on an 8x16 tube: within 4 %, and under half plain tets' error."""
+def test_stabilization_keeps_most_of_the_locking_away(monkeypatch):
+    """beta = 0.2 on an 8x16 tube: within 4 %, and under half plain tets' error."""
+    import needleplan.fem.nodal_volume as nv
+
+    monkeypatch.setattr(nv, "STABILIZATION", 0.2)
     plain, exact = tube_inner_displacement("linear_tet", 0.49, nr=8, nt=16)
     blend, _ = tube_inner_displacement("nodal_volume_tet", 0.49, nr=8, nt=16)
     err_plain, err_blend = abs(plain - exact) / exact, abs(blend - exact) / exact
@@ -158,8 +161,12 @@ def test_both_elements_agree_without_locking_at_nu_03():
     assert abs(plain - nodal) / exact < 0.05
 
 
-def test_mesh_refinement_converges_nodal_volume_tube():
-    """Error falls under refinement (halving the element size at least halves it; beta 0.2)."""
+@pytest.mark.parametrize("beta", [0.0, 0.2])
+def test_mesh_refinement_converges_nodal_volume_tube(monkeypatch, beta):
+    """Error falls under refinement (halving the element size at least halves it)."""
+    import needleplan.fem.nodal_volume as nv
+
+    monkeypatch.setattr(nv, "STABILIZATION", beta)
     coarse, exact = tube_inner_displacement("nodal_volume_tet", 0.49, nr=2, nt=4)
     fine, _ = tube_inner_displacement("nodal_volume_tet", 0.49, nr=4, nt=8)
     assert abs(fine - exact) < 0.5 * abs(coarse - exact)

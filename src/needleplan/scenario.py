@@ -200,7 +200,7 @@ class MaterialConfig(_Model):
     element: Literal["nodal_volume_tet", "linear_tet"] = "nodal_volume_tet"
     # nodal_volume_tet: share of the element-wise volumetric energy (0 = pure nodal average,
     # 1 = plain linear tets); see needleplan.fem.nodal_volume.STABILIZATION
-    volumetric_stabilization: Annotated[float, Field(ge=0, le=1)] = 0.2
+    volumetric_stabilization: Annotated[float, Field(ge=0, le=1)] = 0.0
     regions: dict[str, RegionMaterial] = {
         "surrounding": RegionMaterial(label=0, lambda_MPa=0.33, mu_MPa=0.0067),
         "prostate": RegionMaterial(label=1, lambda_MPa=0.98, mu_MPa=0.0201),

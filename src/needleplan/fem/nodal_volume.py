@@ -39,16 +39,16 @@ Array = NDArray[np.float64]
 #: [choice] Default share ``beta`` of the element-wise volumetric energy blended into the
 #: nodal average: ``Pi_vol = (1 - beta) sum_g V_g lambda_g / 2 theta_g^2 + beta sum_e V_e
 #: lambda_e / 2 theta_e^2`` (beta = 1: plain linear tets). The pure nodal average (beta = 0)
-#: leaves element-level volume modes restrained by the shear modulus alone, and on meshes
-#: graded along the needle these spurious modes let the tissue around the needle sink: set 5,
-#: 2624-node band mesh, contact radius 10 mm, error 28.7 / 17.9 / 12.1 / 9.1 mm for beta =
-#: 0 / 0.05 / 0.2 / 1, the needle-line material 8.6 / 4.9 / 2.5 / 0.7 mm below the needle.
+#: leaves element-level volume modes restrained by the shear modulus alone. With a single contact
+#: ball those modes let the cut drift off the needle on meshes graded along it (set 5, 2624-node
+#: band, contact radius 10 mm: error 28.7 / 17.9 / 12.1 / 9.1 mm for beta = 0 / 0.05 / 0.2 / 1),
+#: which is why beta = 0.2 was the default for a while. The drift was the contact model's (plain
+#: tets drift too, one refinement later); with the needle holding the cut at its own radius
+#: (needleplan.embedded) the pure average converges on band meshes (set 5: 8.65 / 8.70 mm on
+#: 5 / 3.3 mm band cells) and beats beta = 0.2 on uniform ones (docs/convergence.md, section 5).
 #: Lame's tube at nu = 0.49 (4x8 and 8x16 cells) is off by 3.2 / 0.8 % at beta = 0, 8.4 /
-#: 2.6 % at beta = 0.2 and 16.5 / 7.3 % for plain tets: 0.2 keeps half the locking away
-#: and restrains the sinking on 5-6 mm band cells. On 3.3 mm band cells the tissue sinks by
-#: 6.5 mm even at beta = 0.2; whether that is spurious or physical is open
-#: (docs/convergence.md, section 4).
-STABILIZATION = 0.2
+#: 2.6 % at beta = 0.2 and 16.5 / 7.3 % for plain tets.
+STABILIZATION = 0.0
 
 
 class NodalVolumeAssembler(Assembler):
