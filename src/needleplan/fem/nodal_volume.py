@@ -31,7 +31,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from needleplan.fem.assembly import Assembler, csr_pattern
-from needleplan.fem.materials import Material
+from needleplan.fem.materials import Material, _isotropic_stiffness
 
 Array = NDArray[np.float64]
 
@@ -147,23 +147,27 @@ class NodalVolumeAssembler(Assembler):
     def force_and_tangent(self, u: Array) -> tuple[Array, sp.csr_matrix]:
         """Internal forces (3n,) N and the consistent tangent (3n, 3n) N/mm."""
         F = self.deformation_gradient(u)
-        f, K = self.material.element_kernels(F, self.G, self._zero, self.mu, want_tangent=True)
-        assert K is not None
-        theta, dtheta, d2 = self.material.volumetric_measure(
-            F, self.G, want_second=self.material.nonlinear
-        )
+        f, _ = self.material.element_kernels(F, self.G, self._zero, self.mu, want_tangent=False)
+        theta, dtheta, _ = self.material.volumetric_measure(F, self.G, want_second=False)
         theta_g = self._average(theta)
         pbar = self._element_pressure(theta_g, theta)
         fe = ((f + pbar[:, None, None] * dtheta) * self.V[:, None, None]).reshape(-1, 12)
         force = np.bincount(self.element_dofs.ravel(), weights=fe.ravel(), minlength=self.n_dofs)
-        Ke = K.reshape(-1, 144)
-        if d2 is not None:
-            Ke = Ke + pbar[:, None] * d2.reshape(-1, 144)
-        if self.beta > 0.0:
-            g = dtheta.reshape(-1, 12)
-            Ke = Ke + (self.beta * self.lam)[:, None] * np.einsum("ei,ej->eij", g, g).reshape(
-                -1, 144
-            )
+        # The element block in one pass: every term is a combination of mu (G_a . G_b) d_ik,
+        # s_ak s_bi and s_ai s_bk with the spatial gradients s (the reference G for the linear
+        # model). Deviatoric part (lambda = 0): mu, c1 = mu; pressure times d2J/du2 =
+        # J (s_ai s_bk - s_ak s_bi); the element-wise share beta lambda (dJ/du)(dJ/du)^T =
+        # beta lambda J^2 s_ai s_bk.
+        if self.material.nonlinear:
+            J = theta + 1.0
+            s = dtheta / J[:, None, None]
+            c1 = self.mu - pbar * J
+            c2 = pbar * J + self.beta * self.lam * J**2
+        else:
+            s = dtheta  # = G
+            c1 = self.mu
+            c2 = self.beta * self.lam
+        Ke = _isotropic_stiffness(self.G, s, self.mu, c1, c2).reshape(-1, 144)
         Ke = Ke * self.V[:, None]
         data = np.bincount(self._coo_to_csr, weights=Ke.ravel(), minlength=self._nnz)
         local = sp.csr_matrix(
