@@ -39,6 +39,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from needleplan.fem.augmented import AugmentedAssembler
+from needleplan.fem.memo import LastEvaluation
 from needleplan.fem.mollifier import mollified_weights
 from needleplan.fem.newton import solve_equilibrium
 from needleplan.insertion import (
@@ -89,6 +90,8 @@ class EmbeddedInsertion(RunState):
         settings: InsertionSettings,
     ) -> None:
         super().__init__(tissue, pose, law, targets, settings)
+        # the passes of a step start where the last one converged: reuse that assembly
+        self.asm = LastEvaluation(self.asm)
         self.u_prev = np.zeros((self.n, 3))  # displacement one step earlier (predictor)
         self.Q = np.eye(3) - np.outer(self.v, self.v)
         self.radius = settings.contact_radius_mm
