@@ -73,3 +73,32 @@ def test_convergence_cli_writes_study(tmp_path):
     assert sm["coarse_plan_error_mm"]["1.0"] == pytest.approx(base_plan["error_mm"], abs=1e-9)
     assert (out / "convergence.png").stat().st_size > 1000
     assert "extrapolated" in (out / "convergence.md").read_text()
+
+
+def test_a_plan_whose_depth_update_leaves_the_block_stops_inside_it():
+    """Strong friction drags set 1's distal target so far that the paper's depth update asks for
+    a tip beyond the 70 mm block; the study's plan stops the tip 2 mm inside, as reproduce does,
+    instead of failing the whole study."""
+    from needleplan.experiments.convergence import StudyTask, front, refined, run_study_task
+    from needleplan.experiments.paper import set_targets
+    from needleplan.needle.validity import depth_inside
+    from needleplan.planning.linefit import pose_from_parameters
+    from needleplan.scenario import apply_overrides, default_raw
+
+    raw = apply_overrides(
+        default_raw(),
+        [
+            "mesh.element_size_mm=22",
+            "simulation.step_mm=6",
+            'material.element="linear_tet"',
+            "optimizer.max_iterations=3",
+            "interaction.kinetic_friction_N_per_mm=0.8",
+            "interaction.static_friction_N_per_mm=0.9",
+        ],
+    )
+    out = run_study_task(StudyTask(1, 1.0, "plan", raw))
+    sc = refined(raw, 1.0).with_targets(set_targets(1))
+    pose = pose_from_parameters(np.asarray(out["parameters"]), front(sc))
+    limit = depth_inside(sc.build().tissue.mesh, pose)
+    assert pose.depth_mm <= limit + 1e-9
+    assert pose.depth_mm == pytest.approx(limit, abs=1e-6)  # the clamp acted

@@ -30,6 +30,7 @@ import numpy as np
 
 from needleplan.experiments.paper import set_targets
 from needleplan.insertion import simulate_insertion
+from needleplan.needle.validity import depth_inside
 from needleplan.planning.linefit import (
     FrontPlane,
     initial_pose,
@@ -105,6 +106,8 @@ def run_study_task(task: StudyTask) -> dict[str, Any]:
                 min_step_mm=opt.min_step_mm,
                 min_step_deg=opt.min_step_deg,
                 damping=opt.adaptive_damping,
+                # a depth update beyond the block stops the tip 2 mm inside it (as reproduce)
+                depth_limit=lambda pose: depth_inside(mesh, pose),
             )
             final = res.final
             out.update(
