@@ -1,7 +1,7 @@
 """Benchmark of the nodal-volume tangent: one-pass element block against the two-pass baseline.
 
 Not a test. ``NodalVolumeAssembler.force_and_tangent`` builds the element block in one
-``_isotropic_stiffness`` pass (deviatoric part, pressure times d2J and the beta share are
+``isotropic_stiffness`` pass (deviatoric part, pressure times d2J and the beta share are
 combinations of the same three products). The baseline, written here, is the previous
 formulation: the deviatoric stiffness and d2J in two passes, and the beta share as an einsum.
 Both run on the same meshes in the same process, alternating, after a check that they agree to

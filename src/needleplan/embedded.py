@@ -119,8 +119,6 @@ class EmbeddedInsertion(RunState):
         mean over the normal radius.
         """
         x = self.X + u
-        if self.Wn is self.W:
-            return self.W @ x
         return (self.W @ x) @ self.P_axial + (self.Wn @ x) @ self.Q
 
     def axial(self, x: Array) -> Array:
@@ -162,15 +160,14 @@ class EmbeddedInsertion(RunState):
 
     def _add_stations(self, reference_points: Array, state: int, anchors: Array) -> None:
         W_new = mollified_weights(self.reference_locator, reference_points, self.radius, self.n)
-        split = self.normal_radius != self.radius
-        if split:
+        self.W = sp.vstack([self.W, W_new]).tocsr()
+        if self.normal_radius == self.radius:
+            self.Wn = self.W  # one ball: the same weights
+        else:
             Wn_new = mollified_weights(
                 self.reference_locator, reference_points, self.normal_radius, self.n
             )
             self.Wn = sp.vstack([self.Wn, Wn_new]).tocsr()
-        self.W = sp.vstack([self.W, W_new]).tocsr()
-        if not split:
-            self.Wn = self.W
         self.centres = np.concatenate([self.centres, reference_points])
         self.state = np.concatenate([self.state, np.full(len(anchors), state, dtype=np.int64)])
         self.anchor = np.concatenate([self.anchor, anchors])
@@ -215,11 +212,8 @@ class EmbeddedInsertion(RunState):
         forces = np.zeros((self.n, 3))
         anchor = np.where(self.state == NodeState.TIP, depth, self.anchor)
         goal = self.p + anchor[:, None] * self.v  # (k, 3)
-        if self.Wn is self.W:
-            terms = [(held3, self.W, np.eye(3)), (slip, self.W, self.Q)]
-        else:  # axial rows on the contact ball, normal rows on the normal ball
-            terms = [(held3, self.W, self.P_axial), (held3 | slip, self.Wn, self.Q)]
-        for sel, W, P in terms:
+        # axial rows on the contact ball (held stations), normal rows on the normal ball
+        for sel, W, P in ((held3, self.W, self.P_axial), (held3 | slip, self.Wn, self.Q)):
             if not sel.any():
                 continue
             Ws = W[np.flatnonzero(sel)]

@@ -83,6 +83,11 @@ class Tissue:
         return self.support_constraints().nodes
 
 
+#: Radius of the default needle, mm (18 gauge, 1.27 mm diameter): the default ball over which an
+#: embedded needle holds the tissue in its normal directions.
+NEEDLE_RADIUS_MM = 0.635
+
+
 @dataclass(frozen=True)
 class InsertionSettings:
     """Numerical settings of the insertion.
@@ -119,7 +124,7 @@ class InsertionSettings:
     keep_frames: bool = False
     interaction: str = "embedded"
     contact_radius_mm: float = 5.0
-    normal_contact_radius_mm: float | None = 0.635
+    normal_contact_radius_mm: float | None = NEEDLE_RADIUS_MM
     station_spacing_mm: float = 0.5
     contact_stiffness_N_per_mm2: float = 2.0
 

@@ -22,7 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from needleplan.errors import NeedlePathError, OverrideError, ScenarioError
 from needleplan.fem.materials import LinearElastic, Material, NeoHookean
 from needleplan.fem.newton import NewtonOptions
-from needleplan.insertion import InsertionSettings, Tissue
+from needleplan.insertion import NEEDLE_RADIUS_MM, InsertionSettings, Tissue
 from needleplan.mesh.tetmesh import TetMesh
 from needleplan.needle.friction import StickSlipLaw
 from needleplan.needle.pose import Needle, NeedlePose, direction_from_angles
@@ -392,7 +392,7 @@ class SimulationConfig(_Model):
         self,
         keep_frames: bool = False,
         interaction: InteractionConfig | None = None,
-        needle_radius_mm: float = 0.635,
+        needle_radius_mm: float = NEEDLE_RADIUS_MM,
     ) -> InsertionSettings:
         """The InsertionSettings (with the contact model of ``interaction``)."""
         ic = interaction or InteractionConfig()

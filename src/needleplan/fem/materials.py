@@ -172,7 +172,7 @@ class NeoHookean(Material):
             return f, None
         c1 = mu - coef
         c2 = lam * J * (2 * J - 1)
-        return f, _isotropic_stiffness(G, s, mu, c1, c2)
+        return f, isotropic_stiffness(G, s, mu, c1, c2)
 
     def volumetric_measure(
         self, F: Array, G: Array, want_second: bool
@@ -185,7 +185,7 @@ class NeoHookean(Material):
         if not want_second:
             return J - 1.0, d, None
         zero = np.zeros_like(J)
-        H = _isotropic_stiffness(G, s, zero, -J, J)
+        H = isotropic_stiffness(G, s, zero, -J, J)
         return J - 1.0, d, H
 
 
@@ -221,7 +221,7 @@ class LinearElastic(Material):
         f = np.einsum("mij,maj->mai", sigma, G)
         if not want_tangent:
             return f, None
-        return f, _isotropic_stiffness(G, G, mu, mu, lam)
+        return f, isotropic_stiffness(G, G, mu, mu, lam)
 
     def volumetric_measure(
         self, F: Array, G: Array, want_second: bool
@@ -231,7 +231,7 @@ class LinearElastic(Material):
         return theta, G.copy(), None
 
 
-def _isotropic_stiffness(G: Array, s: Array, mu: Array, c1: Array, c2: Array) -> Array:
+def isotropic_stiffness(G: Array, s: Array, mu: Array, c1: Array, c2: Array) -> Array:
     """K_aibk = mu (G_a . G_b) d_ik + c1 s_ak s_bi + c2 s_ai s_bk, shape (m, 4, 3, 4, 3).
 
     ``G`` (m, 4, 3) reference and ``s`` (m, 4, 3) spatial shape-function gradients. One outer

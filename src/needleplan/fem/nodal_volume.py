@@ -31,7 +31,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from needleplan.fem.assembly import Assembler, csr_pattern
-from needleplan.fem.materials import Material, _isotropic_stiffness
+from needleplan.fem.materials import Material, isotropic_stiffness
 
 Array = NDArray[np.float64]
 
@@ -167,7 +167,7 @@ class NodalVolumeAssembler(Assembler):
             s = dtheta  # = G
             c1 = self.mu
             c2 = self.beta * self.lam
-        Ke = _isotropic_stiffness(self.G, s, self.mu, c1, c2).reshape(-1, 144)
+        Ke = isotropic_stiffness(self.G, s, self.mu, c1, c2).reshape(-1, 144)
         Ke = Ke * self.V[:, None]
         data = np.bincount(self._coo_to_csr, weights=Ke.ravel(), minlength=self._nnz)
         local = sp.csr_matrix(
