@@ -13,6 +13,8 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from needleplan.fem.condensed import attach_parts, condensed_parts
+
 Array = NDArray[np.float64]
 
 
@@ -36,7 +38,11 @@ class AugmentedAssembler:
     def force_and_tangent(self, u: Array) -> tuple[Array, sp.csr_matrix]:
         """Internal forces (3n,) N and tangent (3n, 3n) N/mm."""
         f, K = self.base.force_and_tangent(u)
-        return f + self.A @ u - self.b, (K + self.A).tocsr()
+        K_total = (K + self.A).tocsr()
+        parts = condensed_parts(K)
+        if parts is not None:
+            attach_parts(K_total, parts.plus(self.A))
+        return f + self.A @ u - self.b, K_total
 
     def strain_energy(self, u: Array) -> float:
         """Stored energy including the springs (mJ)."""

@@ -35,6 +35,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from needleplan.errors import SolverError
+from needleplan.fem.condensed import CondensedParts
 
 Array = NDArray[np.float64]
 Solve = Callable[[Array], Array]
@@ -130,24 +131,44 @@ class ScipySolver:
         factorization. ``"auto"``: ``"metis"`` when pymetis is installed, else ``"mmd"``.
     cache_patterns : int
         How many sparsity patterns keep their ordering.
+    mixed_form : bool or None
+        Factor tangents that come with condensed parts (the nodal-volume tet's, see
+        :mod:`needleplan.fem.condensed`) in their mixed, one-ring form. None: when the ordering
+        is ``"metis"`` (measured on the 2624-node band mesh: 2.7x faster factorizations, 1.4x
+        faster solves; with SuperLU's own orderings the mixed form is no faster).
     """
 
     orderings = ("auto", "metis", "rcm", "mmd", "colamd")
     #: it caches an analysis per sparsity pattern (see :func:`factorize_free`)
     pattern_reuse = True
 
-    def __init__(self, ordering: str = "auto", cache_patterns: int = 64) -> None:
+    def __init__(
+        self, ordering: str = "auto", cache_patterns: int = 64, mixed_form: bool | None = None
+    ) -> None:
         if ordering not in self.orderings:
             raise ValueError(f"unknown ordering {ordering!r}; known: {list(self.orderings)}")
         self.ordering = ordering
         self.cache_patterns = int(cache_patterns)
+        self.mixed_form = mixed_form
         self._cache: OrderedDict[bytes, NDArray[np.int64]] = OrderedDict()
 
     def __repr__(self) -> str:
-        return f"ScipySolver(ordering={self.ordering!r})"
+        extra = "" if self.mixed_form is None else f", mixed_form={self.mixed_form!r}"
+        return f"ScipySolver(ordering={self.ordering!r}{extra})"
 
     def __getstate__(self) -> dict[str, Any]:
-        return {"ordering": self.ordering, "cache_patterns": self.cache_patterns}
+        return {
+            "ordering": self.ordering,
+            "cache_patterns": self.cache_patterns,
+            "mixed_form": self.mixed_form,
+        }
+
+    @property
+    def prefers_mixed_form(self) -> bool:
+        """Whether tangents with condensed parts are factored in their mixed form."""
+        if self.mixed_form is not None:
+            return bool(self.mixed_form)
+        return self.resolved_ordering() == "metis"
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__init__(**state)  # type: ignore[misc]
@@ -282,6 +303,11 @@ class AutoSolver:
     def factorize(self, matrix: sp.spmatrix) -> Solve:
         """Factor with the chosen solver."""
         return self.chosen().factorize(matrix)
+
+    @property
+    def prefers_mixed_form(self) -> bool:
+        """Whether the chosen solver factors condensed tangents in their mixed form."""
+        return prefers_mixed_form(self.chosen())
 
 
 _REGISTRY: dict[str, LinearSolver] = {}
@@ -426,8 +452,21 @@ class _FreeBlockFactor(Factor):
         )
 
 
+def prefers_mixed_form(solver: str | LinearSolver) -> bool:
+    """Whether ``solver`` factors tangents with condensed parts in their mixed form.
+
+    Solvers say so by a ``prefers_mixed_form`` attribute (:class:`ScipySolver` with METIS,
+    Pardiso); others (plain factory functions, which may expect a definite matrix) never see
+    the indefinite mixed matrix.
+    """
+    return bool(getattr(get_linear_solver(solver), "prefers_mixed_form", False))
+
+
 def factorize_free(
-    solver: str | LinearSolver, matrix: sp.spmatrix, free: NDArray[np.int64]
+    solver: str | LinearSolver,
+    matrix: sp.spmatrix,
+    free: NDArray[np.int64],
+    parts: CondensedParts | None = None,
 ) -> Solve:
     """Factor the block ``matrix[free][:, free]`` (a tangent reduced to its free dofs).
 
@@ -437,13 +476,26 @@ def factorize_free(
     the needle's constrained set does, so one analysis serves a whole simulation. Other solvers
     get the extracted block.
 
+    ``parts`` (optional) are the condensed parts of ``matrix``
+    (:class:`~needleplan.fem.condensed.CondensedParts`, ``matrix = local + C^T diag(w) C``):
+    a solver that :func:`prefers_mixed_form` then factors the mixed matrix of the free block
+    instead, which solves the same system to round-off and reports the same inertia.
+
     The pattern kept per matrix size depends on what this process factored before, so results
     are bitwise reproducible for the same sequence of solves in a process and agree otherwise
     to solver round-off (1e-14 mm on the default insertion).
     """
     s = get_linear_solver(solver)
     free = np.asarray(free, dtype=np.int64)
-    M = sp.csr_matrix(matrix)
+    if parts is not None and prefers_mixed_form(s):
+        n = parts.local.shape[0]
+        g = parts.weights.size
+        inner = _factorize_block(s, parts.mixed_matrix(), np.r_[free, n + np.arange(g)])
+        return _SchurFactor(inner, free.size, g)
+    return _factorize_block(s, sp.csr_matrix(matrix), free)
+
+
+def _factorize_block(s: LinearSolver, M: sp.csr_matrix, free: NDArray[np.int64]) -> Solve:
     if getattr(s, "pattern_reuse", False) and free.size < M.shape[0]:
         # Dofs never free so far (the supports) are left out altogether: pinning them would
         # only add fill. The others stay in the pattern, pinned when not free this time.
@@ -462,6 +514,27 @@ def factorize_free(
         if A is not None:
             return _FreeBlockFactor(s.factorize(A), keep.size, inner_free)
     return s.factorize(M[free][:, free])
+
+
+class _SchurFactor(Factor):
+    """Solves ``K x = b`` through a factor of the mixed matrix ``[[L, C^T], [C, -D]]``.
+
+    ``K = L + C^T D^-1 C`` is the Schur complement of the ``g`` extra unknowns, so
+    ``x = (M^-1 [b; 0])[:f]``, and ``K`` has ``g`` negative eigenvalues fewer than ``M``
+    (``-D`` is negative definite).
+    """
+
+    def __init__(self, inner: Solve, f: int, g: int) -> None:
+        def solve(b: Array) -> Array:  # no reference to self: freed as soon as dropped
+            full = np.zeros((f + g,) + b.shape[1:])
+            full[:f] = b
+            return np.asarray(inner(full))[:f]
+
+        def inertia() -> int | None:
+            neg = getattr(inner, "negative_eigenvalues", None)
+            return None if neg is None else int(neg) - g
+
+        super().__init__(solve, f, inertia if isinstance(inner, Factor) else None)
 
 
 _EVER_FREE: OrderedDict[int, NDArray[np.bool_]] = OrderedDict()

@@ -24,8 +24,9 @@ from numpy.typing import NDArray
 
 from needleplan.errors import ConvergenceError, ElementInversionError, SolverError
 from needleplan.fem.assembly import Assembler
+from needleplan.fem.condensed import condensed_parts
 from needleplan.fem.constraints import NodalConstraints
-from needleplan.fem.linsolve import LinearSolver, factorize_free
+from needleplan.fem.linsolve import LinearSolver, factorize_free, prefers_mixed_form
 
 Array = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -178,7 +179,12 @@ class _Increment:
         K_loc = (self.T.T @ K @ self.T).tocsr() if self.T is not None else K
         K_f = K_loc[self.free]
         self.fact = None  # free the old factorization before computing the next
-        solve = factorize_free(self.opt.linear_solver, K_loc, self.free) if self.free.size else None
+        solve = None
+        if self.free.size:
+            parts = condensed_parts(K) if prefers_mixed_form(self.opt.linear_solver) else None
+            if parts is not None and self.T is not None:
+                parts = parts.transformed(self.T)
+            solve = factorize_free(self.opt.linear_solver, K_loc, self.free, parts)
         self.fact = Factorization(self.key, solve, K_f[:, self.pd])
         self.factorizations += 1
         return K

@@ -21,7 +21,9 @@ closed-form homogeneous solution is reproduced exactly, as with plain linear tet
 The internal force stays element-local (``V_e pbar_e dtheta_e``, ``pbar_e`` the mean of the
 nodal pressures ``lambda_g theta_g`` of the element's corners); the tangent gains the term
 ``sum_g (lambda_g / V_g) b_g b_g^T`` that couples the nodes around a node (two rings of the mesh
-graph), assembled as ``B^T diag(lambda / V) B`` from a fixed pattern of ``B``.
+graph), assembled as ``B^T diag(lambda / V) B`` from a fixed pattern of ``B``. The tangent
+carries its one-ring parts (:mod:`needleplan.fem.condensed`), so solvers with a
+nested-dissection ordering factor the sparser mixed (displacement-pressure) form instead.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from needleplan.fem.assembly import Assembler, csr_pattern
+from needleplan.fem.condensed import CondensedParts, attach_parts
 from needleplan.fem.materials import Material, isotropic_stiffness
 
 Array = NDArray[np.float64]
@@ -178,9 +181,13 @@ class NodalVolumeAssembler(Assembler):
         B = sp.csr_matrix(
             (b_data, self._b_indices, self._b_indptr), shape=(self.n_groups, self.n_dofs)
         )
-        scale = sp.diags((1.0 - self.beta) * self.group_lam / self.group_volume)
-        coupling = (B.T @ (scale @ B)).tocsr()
-        return force, (local + coupling).tocsr()
+        weights = (1.0 - self.beta) * self.group_lam / self.group_volume
+        coupling = (B.T @ (sp.diags(weights) @ B)).tocsr()
+        K = (local + coupling).tocsr()
+        if self.beta < 1.0 and np.all(weights > 0):
+            # the one-ring parts, for solvers that factor the mixed form (fem.condensed)
+            attach_parts(K, CondensedParts(local.tocsr(), B, weights))
+        return force, K
 
     def strain_energy(self, u: Array) -> float:
         """Total stored energy (mJ = N mm)."""

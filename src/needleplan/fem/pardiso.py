@@ -257,6 +257,10 @@ class PardisoSolver:
         setting above (which ``threadpoolctl.threadpool_limits`` lowers in parallel runs).
     threaded_from_dofs : int
         Size (unknowns) from which MKL's threads are used when ``threads`` is None.
+    mixed_form : bool
+        Factor tangents that come with condensed parts (the nodal-volume tet's, see
+        :mod:`needleplan.fem.condensed`) in their mixed, one-ring form (symmetric indefinite,
+        which type -2 handles).
 
     The object itself holds no MKL state when pickled: workers start with empty handles.
     """
@@ -270,8 +274,10 @@ class PardisoSolver:
         keep_idle: int = 2,
         threads: int | None = None,
         threaded_from_dofs: int = 30000,
+        mixed_form: bool = True,
     ) -> None:
         self.symmetric = bool(symmetric)
+        self.mixed_form = bool(mixed_form)
         self.keep_idle = int(keep_idle)
         self.threads = threads
         self.threaded_from_dofs = int(threaded_from_dofs)
@@ -281,10 +287,15 @@ class PardisoSolver:
         self.analyses = 0  # symbolic analyses done by this object
         self.factorizations = 0
 
+    @property
+    def prefers_mixed_form(self) -> bool:
+        """Whether tangents with condensed parts are factored in their mixed form."""
+        return self.mixed_form and self.symmetric
+
     def __repr__(self) -> str:
         return (
             f"PardisoSolver(symmetric={self.symmetric}, keep_idle={self.keep_idle}, "
-            f"threads={self.threads})"
+            f"threads={self.threads}, mixed_form={self.mixed_form})"
         )
 
     def __getstate__(self) -> dict[str, Any]:
@@ -293,6 +304,7 @@ class PardisoSolver:
             "keep_idle": self.keep_idle,
             "threads": self.threads,
             "threaded_from_dofs": self.threaded_from_dofs,
+            "mixed_form": self.mixed_form,
         }
 
     def __setstate__(self, state: dict[str, Any]) -> None:

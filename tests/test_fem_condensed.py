@@ -1,0 +1,192 @@
+"""The mixed (one-ring) form of the nodal-volume tangent: same solves, same inertia, same run."""
+
+import pickle
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from needleplan.fem import linsolve
+from needleplan.fem.augmented import AugmentedAssembler
+from needleplan.fem.condensed import CondensedParts, attach_parts, condensed_parts
+from needleplan.fem.constraints import NodalConstraints
+from needleplan.fem.linsolve import FunctionSolver, ScipySolver, factorize_free
+from needleplan.fem.materials import NeoHookean
+from needleplan.fem.newton import NewtonOptions, solve_equilibrium
+from needleplan.fem.nodal_volume import NodalVolumeAssembler
+from needleplan.fem.pardiso import PardisoSolver, pardiso_available
+from needleplan.mesh.phantom import box_with_ellipsoid
+
+needs_pardiso = pytest.mark.skipif(not pardiso_available(), reason="pypardiso not installed")
+
+
+@pytest.fixture(autouse=True)
+def _fresh_patterns(monkeypatch):
+    monkeypatch.setattr(linsolve, "_EVER_FREE", type(linsolve._EVER_FREE)())
+
+
+@pytest.fixture(scope="module")
+def block():
+    mesh = box_with_ellipsoid(
+        size_mm=(40.0, 30.0, 30.0),
+        centre_mm=(20.0, 15.0, 15.0),
+        semi_axes_mm=(10.0, 8.0, 8.0),
+        element_size_mm=6.0,
+    )
+    lam = np.where(mesh.regions == 1, 0.98, 0.33)
+    mu = np.where(mesh.regions == 1, 0.0201, 0.0067)
+    asm = NodalVolumeAssembler(mesh.nodes, mesh.tets, NeoHookean(lam=lam, mu=mu))
+    return mesh, asm
+
+
+def deformed_tangent(asm, seed=0, scale=0.3):
+    u = np.random.default_rng(seed).normal(scale=scale, size=asm.n_dofs)
+    return asm.force_and_tangent(u)
+
+
+def test_the_parts_sum_to_the_assembled_tangent(block):
+    _, asm = block
+    _, K = deformed_tangent(asm)
+    parts = condensed_parts(K)
+    assert parts is not None and parts.weights.size == asm.n_groups
+    scale = abs(K).max()
+    assert abs(parts.matrix() - K).max() <= 1e-13 * scale
+    # the local part has the one-ring pattern of plain tets, the sum two rings
+    from needleplan.fem.assembly import Assembler
+
+    one_ring = Assembler(asm.reference_nodes, asm.tets, asm.material).force_and_tangent(
+        np.zeros(asm.n_dofs)
+    )[1]
+    assert parts.local.nnz <= one_ring.nnz < 0.5 * K.nnz
+
+
+def test_plain_tets_carry_no_parts(block):
+    mesh, asm = block
+    beta1 = NodalVolumeAssembler(mesh.nodes, mesh.tets, asm.material, stabilization=1.0)
+    assert condensed_parts(deformed_tangent(beta1)[1]) is None
+
+
+def test_parts_follow_added_springs_and_a_change_of_frame(block, rng):
+    _, asm = block
+    n = asm.n_dofs
+    A = sp.random(n, n, density=2e-3, random_state=1)
+    A = (A @ A.T).tocsr()  # symmetric positive semi-definite springs
+    f, K = AugmentedAssembler(asm, A, np.zeros(n)).force_and_tangent(
+        np.random.default_rng(0).normal(scale=0.3, size=n)
+    )
+    parts = condensed_parts(K)
+    assert abs(parts.matrix() - K).max() <= 1e-13 * abs(K).max()
+    Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    T = sp.block_diag([Q] * (n // 3), format="csr")
+    moved = parts.transformed(T)
+    assert abs(moved.matrix() - T.T @ K @ T).max() <= 1e-12 * abs(K).max()
+
+
+def solvers():
+    return [
+        ScipySolver("rcm", mixed_form=True),
+        ScipySolver("mmd", mixed_form=True),
+        pytest.param(PardisoSolver(), marks=needs_pardiso),
+    ]
+
+
+@pytest.mark.parametrize("solver", solvers(), ids=repr)
+@pytest.mark.parametrize("shift", [0.0, 1.0])
+def test_the_mixed_factor_solves_the_condensed_block_and_knows_its_inertia(
+    block, rng, solver, shift
+):
+    mesh, asm = block
+    _, K = deformed_tangent(asm)
+    parts = condensed_parts(K)
+    n = asm.n_dofs
+    if shift:  # make the block indefinite: the inertia must be K's, not the mixed matrix's
+        S = shift * float(np.median(K.diagonal())) * sp.eye(n, format="csr")
+        parts = parts.plus(-S)
+        K = (K - S).tocsr()
+    free = np.flatnonzero(np.repeat(mesh.nodes[:, 2] > 1e-9, 3))  # bottom held
+    b = rng.standard_normal((free.size, 2))
+    dense = K.toarray()[np.ix_(free, free)]
+    f = factorize_free(solver, K, free, parts)
+    assert isinstance(f, linsolve._SchurFactor)
+    x = f(b)
+    assert np.linalg.norm(dense @ x - b) <= 1e-9 * np.linalg.norm(b)
+    neg = f.negative_eigenvalues
+    if neg is not None:
+        assert neg == int(np.sum(np.linalg.eigvalsh(dense) < 0))
+    if shift:
+        assert int(np.sum(np.linalg.eigvalsh(dense) < 0)) > 0
+
+
+def test_solvers_that_do_not_ask_for_it_never_see_the_mixed_matrix(block, rng):
+    mesh, asm = block
+    _, K = deformed_tangent(asm)
+    seen = []
+
+    def chol_like(M):
+        seen.append(M.shape[0])
+        return np.linalg.inv(M.toarray()).__matmul__
+
+    free = np.arange(30, asm.n_dofs)
+    for s in (FunctionSolver(chol_like), ScipySolver("mmd", mixed_form=False)):
+        f = factorize_free(s, K, free, condensed_parts(K))
+        b = rng.standard_normal(free.size)
+        np.testing.assert_allclose(f(b), np.linalg.solve(K.toarray()[30:, 30:], b), rtol=1e-8)
+    assert seen == [free.size]
+    assert not ScipySolver("mmd").prefers_mixed_form
+    assert ScipySolver("mmd", mixed_form=True).prefers_mixed_form
+
+
+def test_solver_choice_survives_pickling():
+    s = pickle.loads(pickle.dumps(ScipySolver("rcm", mixed_form=True)))
+    assert s.prefers_mixed_form and s.ordering == "rcm"
+    p = pickle.loads(pickle.dumps(PardisoSolver(mixed_form=False)))
+    assert not p.prefers_mixed_form
+
+
+def test_attach_rejects_inconsistent_parts():
+    L = sp.eye(6, format="csr")
+    C = sp.csr_matrix(np.ones((2, 6)))
+    with pytest.raises(ValueError, match="positive"):
+        CondensedParts(L, C, np.array([1.0, 0.0]))
+    with pytest.raises(ValueError, match=r"\(n, n\)"):
+        CondensedParts(L, sp.csr_matrix(np.ones((2, 5))), np.ones(2))
+    K = attach_parts(sp.eye(6, format="csr"), CondensedParts(L, C, np.ones(2)))
+    assert condensed_parts(K) is not None and condensed_parts(K.copy()) is None
+
+
+def test_an_equilibrium_is_the_same_through_either_form(block, monkeypatch):
+    """A nonlinear solve (bottom held, top pushed down 3 mm in frames turned about z, so the
+    parts go through the change of frame): both forms reach the same state in the same Newton
+    iterations, to the solver's tolerance."""
+    mesh, asm = block
+    z = mesh.nodes[:, 2]
+    bottom = np.flatnonzero(z <= 1e-9)
+    top = np.flatnonzero(z >= z.max() - 1e-9)
+    nodes = np.r_[bottom, top]
+    mask = np.zeros((nodes.size, 3), dtype=bool)
+    mask[: bottom.size] = True
+    mask[bottom.size :, 2] = True
+    values = np.zeros((nodes.size, 3))
+    values[bottom.size :, 2] = -3.0
+    a = np.radians(30.0)
+    turn = np.array([[np.cos(a), np.sin(a), 0.0], [-np.sin(a), np.cos(a), 0.0], [0, 0, 1.0]])
+    frames = np.repeat(np.eye(3)[None], nodes.size, axis=0)
+    frames[bottom.size :] = turn
+    c = NodalConstraints(nodes, frames, mask, values)
+    made = []
+
+    class Counting(linsolve._SchurFactor):
+        def __init__(self, *args):
+            made.append(args[1:])
+            super().__init__(*args)
+
+    monkeypatch.setattr(linsolve, "_SchurFactor", Counting)
+    out = {}
+    for mixed in (False, True):
+        opt = NewtonOptions(rtol=1e-10, linear_solver=ScipySolver("rcm", mixed_form=mixed))
+        out[mixed] = solve_equilibrium(asm, c, options=opt)
+    a, b = out[False], out[True]
+    assert len(made) == b.factorizations > 0  # every factorization of the mixed run was mixed
+    assert a.iterations == b.iterations
+    np.testing.assert_allclose(b.displacement, a.displacement, atol=1e-9)
+    assert abs(a.displacement[top, 2]).max() == pytest.approx(3.0)
