@@ -20,10 +20,21 @@ def series(arg):
 def die_once(arg):
     """Kill the worker process the first time (a marker file records the attempt)."""
     marker = Path(arg["marker"])
-    if not marker.exists():
-        marker.write_text(str(os.getpid()))
+    try:  # atomic: of two workers starting a first attempt at once, only one dies
+        fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        pass
+    else:
+        os.write(fd, str(os.getpid()).encode())
+        os.close(fd)
         os._exit(1)
-    first = int(marker.read_text())
+    text = ""
+    for _ in range(500):  # the dying worker may not have written its pid yet
+        text = marker.read_text().strip()
+        if text:
+            break
+        time.sleep(0.01)
+    first = int(text)
     return {"n": arg["n"], "square": arg["n"] ** 2, "pid_differs": os.getpid() != first}
 
 

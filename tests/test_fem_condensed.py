@@ -132,8 +132,8 @@ def test_solvers_that_do_not_ask_for_it_never_see_the_mixed_matrix(block, rng):
         b = rng.standard_normal(free.size)
         np.testing.assert_allclose(f(b), np.linalg.solve(K.toarray()[30:, 30:], b), rtol=1e-8)
     assert seen == [free.size]
-    assert not ScipySolver("mmd").prefers_mixed_form
-    assert ScipySolver("mmd", mixed_form=True).prefers_mixed_form
+    assert ScipySolver("mmd").prefers_mixed_form and not ScipySolver("rcm").prefers_mixed_form
+    assert ScipySolver("rcm", mixed_form=True).prefers_mixed_form
 
 
 def test_solver_choice_survives_pickling():

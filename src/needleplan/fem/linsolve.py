@@ -133,9 +133,10 @@ class ScipySolver:
         How many sparsity patterns keep their ordering.
     mixed_form : bool or None
         Factor tangents that come with condensed parts (the nodal-volume tet's, see
-        :mod:`needleplan.fem.condensed`) in their mixed, one-ring form. None: when the ordering
-        is ``"metis"`` (measured on the 2624-node band mesh: 2.7x faster factorizations, 1.4x
-        faster solves; with SuperLU's own orderings the mixed form is no faster).
+        :mod:`needleplan.fem.condensed`) in their mixed, one-ring form. None: with the
+        ``"metis"`` and ``"mmd"`` orderings, where it was measured (set 5 on the 2624-node band
+        mesh, same Newton iterations and factorizations: 1.37x faster insertions with either;
+        no change at 653 nodes); ``"rcm"`` and ``"colamd"`` factor the condensed matrix.
     """
 
     orderings = ("auto", "metis", "rcm", "mmd", "colamd")
@@ -168,7 +169,7 @@ class ScipySolver:
         """Whether tangents with condensed parts are factored in their mixed form."""
         if self.mixed_form is not None:
             return bool(self.mixed_form)
-        return self.resolved_ordering() == "metis"
+        return self.resolved_ordering() in ("metis", "mmd")
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__init__(**state)  # type: ignore[misc]
