@@ -8,10 +8,18 @@ import scipy.sparse as sp
 
 from needleplan.fem import linsolve
 from needleplan.fem.augmented import AugmentedAssembler
-from needleplan.fem.condensed import CondensedParts, attach_parts, condensed_parts
+from needleplan.fem.condensed import (
+    CondensedParts,
+    attach_parts,
+    condensed_parts,
+    is_summed,
+    summed_matrix,
+    tangent_operator,
+)
 from needleplan.fem.constraints import NodalConstraints
 from needleplan.fem.linsolve import FunctionSolver, ScipySolver, factorize_free
 from needleplan.fem.materials import NeoHookean
+from needleplan.fem.memo import LastEvaluation
 from needleplan.fem.newton import NewtonOptions, solve_equilibrium
 from needleplan.fem.nodal_volume import NodalVolumeAssembler
 from needleplan.fem.pardiso import PardisoSolver, pardiso_available
@@ -58,6 +66,49 @@ def test_the_parts_sum_to_the_assembled_tangent(block):
         np.zeros(asm.n_dofs)
     )[1]
     assert parts.local.nnz <= one_ring.nnz < 0.5 * K.nnz
+
+
+def test_an_unsummed_tangent_is_the_one_ring_part_and_stands_for_the_whole(block, rng):
+    _, asm = block
+    u = np.random.default_rng(0).normal(scale=0.3, size=asm.n_dofs)
+    f, K = asm.force_and_tangent(u)
+    g, L = asm.force_and_tangent(u, summed=False)
+    np.testing.assert_array_equal(f, g)
+    assert is_summed(K) and not is_summed(L)
+    assert L is condensed_parts(L).local and L.nnz < 0.5 * K.nnz
+    scale = abs(K).max()
+    assert abs(summed_matrix(L) - K).max() <= 1e-13 * scale
+    x = rng.standard_normal(asm.n_dofs)
+    np.testing.assert_allclose(tangent_operator(L)(x), K @ x, rtol=0, atol=1e-12 * scale * 10)
+    np.testing.assert_array_equal(tangent_operator(K)(x), K @ x)
+    rows, cols = np.arange(5, asm.n_dofs, 2), np.array([0, 1, 2, 40, 41])
+    block_ = condensed_parts(L).block(rows, cols)
+    assert abs(block_ - K[rows][:, cols]).max() <= 1e-13 * scale
+    # the springs wrapper keeps it unsummed and adds to the local part
+    A = sp.identity(asm.n_dofs, format="csr") * 0.5
+    _, LA = AugmentedAssembler(asm, A, np.zeros(asm.n_dofs)).force_and_tangent(u, summed=False)
+    assert not is_summed(LA)
+    assert abs(summed_matrix(LA) - (K + A)).max() <= 1e-13 * scale
+
+
+def test_the_memory_serves_an_unsummed_request_but_not_the_reverse(block):
+    _, asm = block
+    calls = []
+
+    class Counting:
+        condensed_tangent = True
+
+        def force_and_tangent(self, u, summed=True):
+            calls.append(summed)
+            return asm.force_and_tangent(u, summed=summed)
+
+    memo = LastEvaluation(Counting())
+    u = np.zeros(asm.n_dofs)
+    _, L = memo.force_and_tangent(u, summed=False)
+    _, K = memo.force_and_tangent(u)  # an unsummed memory cannot answer a summed request
+    assert is_summed(K) and calls == [False, True]
+    _, K2 = memo.force_and_tangent(u, summed=False)  # a summed one answers both
+    assert K2 is K and calls == [False, True]
 
 
 def test_plain_tets_carry_no_parts(block):
@@ -154,10 +205,11 @@ def test_attach_rejects_inconsistent_parts():
     assert condensed_parts(K) is not None and condensed_parts(K.copy()) is None
 
 
-def test_an_equilibrium_is_the_same_through_either_form(block, monkeypatch):
+@pytest.mark.parametrize("krylov", [False, True], ids=["modified-newton", "newton-krylov"])
+def test_an_equilibrium_is_the_same_through_either_form(block, monkeypatch, krylov):
     """A nonlinear solve (bottom held, top pushed down 3 mm in frames turned about z, so the
     parts go through the change of frame): both forms reach the same state in the same Newton
-    iterations, to the solver's tolerance."""
+    iterations, to the solver's tolerance; the mixed run never sums the coupling."""
     mesh, asm = block
     z = mesh.nodes[:, 2]
     bottom = np.flatnonzero(z <= 1e-9)
@@ -183,10 +235,18 @@ def test_an_equilibrium_is_the_same_through_either_form(block, monkeypatch):
     monkeypatch.setattr(linsolve, "_SchurFactor", Counting)
     out = {}
     for mixed in (False, True):
-        opt = NewtonOptions(rtol=1e-10, linear_solver=ScipySolver("rcm", mixed_form=mixed))
+        opt = NewtonOptions(
+            rtol=1e-10,
+            linear_solver=ScipySolver("rcm", mixed_form=mixed),
+            reuse_factorization=True,
+            krylov_iterations=30 if krylov else 0,
+        )
         out[mixed] = solve_equilibrium(asm, c, options=opt)
     a, b = out[False], out[True]
     assert len(made) == b.factorizations > 0  # every factorization of the mixed run was mixed
+    if krylov:  # the tangents of a Krylov run: summed for the condensed solver only
+        assert is_summed(a.tangent) and not is_summed(b.tangent)
+        assert b.krylov_iterations > 0 and b.factorizations < b.iterations
     assert a.iterations == b.iterations
-    np.testing.assert_allclose(b.displacement, a.displacement, atol=1e-9)
+    np.testing.assert_allclose(b.displacement, a.displacement, atol=1e-7 if krylov else 1e-9)
     assert abs(a.displacement[top, 2]).max() == pytest.approx(3.0)

@@ -13,7 +13,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from needleplan.fem.condensed import attach_parts, condensed_parts
+from needleplan.fem.condensed import attach_parts, condensed_parts, is_summed
 
 Array = NDArray[np.float64]
 
@@ -35,13 +35,17 @@ class AugmentedAssembler:
         """Internal forces (3n,) N."""
         return self.base.internal_force(u) + self.A @ u - self.b
 
-    def force_and_tangent(self, u: Array) -> tuple[Array, sp.csr_matrix]:
-        """Internal forces (3n,) N and tangent (3n, 3n) N/mm."""
-        f, K = self.base.force_and_tangent(u)
+    def force_and_tangent(self, u: Array, summed: bool = True) -> tuple[Array, sp.csr_matrix]:
+        """Internal forces (3n,) N and tangent (3n, 3n) N/mm (``summed``: see the base's)."""
+        f, K = (
+            self.base.force_and_tangent(u, summed=False)
+            if not summed
+            else (self.base.force_and_tangent(u))
+        )
         K_total = (K + self.A).tocsr()
         parts = condensed_parts(K)
         if parts is not None:
-            attach_parts(K_total, parts.plus(self.A))
+            attach_parts(K_total, parts.plus(self.A), summed=is_summed(K))
         return f + self.A @ u - self.b, K_total
 
     def strain_energy(self, u: Array) -> float:

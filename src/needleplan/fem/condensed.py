@@ -9,20 +9,28 @@ Schur complement of the mixed (displacement-pressure) matrix::
     M = [ L    C^T      ]        K x = b   <=>   M [x; y] = [b; 0]    (y = diag(w) C x)
         [ C   -diag(1/w)]
 
-whose pattern is one ring with one more unknown per group. With a nested-dissection ordering
-(METIS, Pardiso's) ``M`` factors several times faster than ``K`` and its solves are cheaper,
-for the same ``x`` to round-off. ``M`` is symmetric and indefinite with exactly
-``len(w)`` negative eigenvalues more than ``K`` (Haynsworth's inertia additivity), so
-``K``'s inertia is still known.
+whose pattern is one ring with one more unknown per group. ``M`` factors several times faster
+than ``K`` and its solves are cheaper, for the same ``x`` to round-off. ``M`` is symmetric and
+indefinite with exactly ``len(w)`` negative eigenvalues more than ``K`` (Haynsworth's inertia
+additivity), so ``K``'s inertia is still known.
 
 :func:`attach_parts` hangs the parts on the assembled ``K`` (a scipy CSR matrix) so that they
 travel with it through wrappers that add penalty terms or change the frame; solvers that prefer
 the mixed form (:func:`needleplan.fem.linsolve.factorize_free`) use them, everything else sees
 an ordinary matrix.
+
+An assembler that says ``condensed_tangent = True`` also gives, when asked with
+``force_and_tangent(u, summed=False)``, a tangent whose coupling is *not* summed: the matrix is
+then only ``L`` (plus whatever wrappers add), marked as such, with the parts attached. The
+equilibrium solver asks for it when its linear solver factors the mixed form anyway, and uses
+:func:`tangent_operator` and :meth:`CondensedParts.block` instead of the matrix, which saves
+forming ``C^T W C`` (a sparse product as costly as the element blocks) at every Newton
+iteration. Every other consumer gets summed tangents.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +40,7 @@ from numpy.typing import NDArray
 Array = NDArray[np.float64]
 
 _ATTRIBUTE = "condensed_parts"
+_UNSUMMED = "condensed_unsummed"
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,6 +80,17 @@ class CondensedParts:
         """The parts of ``T^T K T``."""
         return CondensedParts((T.T @ self.local @ T).tocsr(), (self.C @ T).tocsr(), self.weights)
 
+    def block(self, rows: NDArray[np.int64], cols: NDArray[np.int64]) -> sp.csr_matrix:
+        """``K[rows][:, cols]`` (assembled) for a few ``cols`` or ``rows``."""
+        Cr = self.C[:, rows].tocsc()
+        Cc = self.C[:, cols].tocsc()
+        coupling = Cr.T @ (sp.diags(self.weights) @ Cc)
+        return (self.local[rows][:, cols] + coupling).tocsr()
+
+    def matvec(self, x: Array) -> Array:
+        """``K x`` for x (n,) without assembling ``K``."""
+        return self.local @ x + self.C.T @ (self.weights * (self.C @ x))
+
     def mixed_matrix(self) -> sp.csr_matrix:
         """The mixed matrix ``M`` (n + g, n + g): the n dofs first, then one unknown per group."""
         return sp.bmat(
@@ -78,10 +98,37 @@ class CondensedParts:
         )
 
 
-def attach_parts(K: sp.csr_matrix, parts: CondensedParts) -> sp.csr_matrix:
-    """Hang ``parts`` on the assembled matrix ``K`` (returned, not copied)."""
+def attach_parts(K: sp.csr_matrix, parts: CondensedParts, summed: bool = True) -> sp.csr_matrix:
+    """Hang ``parts`` on ``K`` (returned, not copied).
+
+    ``summed=False`` marks ``K`` as holding ``parts.local`` only (the coupling not summed).
+    """
     setattr(K, _ATTRIBUTE, parts)
+    setattr(K, _UNSUMMED, not summed)
     return K
+
+
+def is_summed(K: object) -> bool:
+    """Whether ``K`` is the whole tangent (False only for a tangent asked for unsummed)."""
+    return not getattr(K, _UNSUMMED, False)
+
+
+def summed_matrix(K: sp.csr_matrix) -> sp.csr_matrix:
+    """``K`` itself when summed, else the whole tangent assembled from its parts."""
+    if is_summed(K):
+        return K
+    parts = condensed_parts(K)
+    assert parts is not None
+    return attach_parts(parts.matrix(), parts)
+
+
+def tangent_operator(K: sp.csr_matrix) -> Callable[[Array], Array]:
+    """``x -> K x`` for the whole tangent, summed or not."""
+    if is_summed(K):
+        return K.__matmul__
+    parts = condensed_parts(K)
+    assert parts is not None
+    return parts.matvec
 
 
 def condensed_parts(K: object) -> CondensedParts | None:

@@ -17,6 +17,8 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from needleplan.fem.condensed import is_summed
+
 Array = NDArray[np.float64]
 
 
@@ -37,12 +39,20 @@ class LastEvaluation:
     def _hit(self, u: Array) -> bool:
         return self._u is not None and self._u.shape == u.shape and np.array_equal(self._u, u)
 
-    def force_and_tangent(self, u: Array) -> tuple[Array, sp.csr_matrix]:
-        """Internal forces (3n,) N and tangent (3n, 3n) N/mm (the tangent is shared: read only)."""
-        if self._K is not None and self._hit(u):
+    def force_and_tangent(self, u: Array, summed: bool = True) -> tuple[Array, sp.csr_matrix]:
+        """Internal forces (3n,) N and tangent (3n, 3n) N/mm (the tangent is shared: read only).
+
+        ``summed=False`` is passed on (see :mod:`needleplan.fem.condensed`); a remembered summed
+        tangent serves either request, an unsummed one only unsummed requests.
+        """
+        if self._K is not None and self._hit(u) and (not summed or is_summed(self._K)):
             assert self._f is not None
             return self._f.copy(), self._K
-        f, K = self.base.force_and_tangent(u)
+        f, K = (
+            self.base.force_and_tangent(u)
+            if summed
+            else (self.base.force_and_tangent(u, summed=False))
+        )
         self._u, self._f, self._K = np.array(u, dtype=np.float64), f.copy(), K
         return f, K
 

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from needleplan.errors import ConvergenceError, ElementInversionError, SolverError
 from needleplan.fem.assembly import Assembler
-from needleplan.fem.condensed import condensed_parts
+from needleplan.fem.condensed import condensed_parts, is_summed, tangent_operator
 from needleplan.fem.constraints import NodalConstraints
 from needleplan.fem.linsolve import LinearSolver, factorize_free, prefers_mixed_form
 
@@ -116,6 +116,9 @@ class EquilibriumResult:
     increments : converged load increments
     cutbacks : load-increment halvings
     residual_history : residual norm (N) at every iteration
+    tangent : (3n, 3n) N/mm, the last tangent, as the assembler gave it: with a solver that
+        factors the mixed form it may hold the one-ring part only
+        (:func:`needleplan.fem.condensed.summed_matrix` gives the whole).
     """
 
     displacement: Array
@@ -161,31 +164,48 @@ class _Increment:
         self.krylov_iterations = 0
         self.stale = False  # the kept factorization needed many GMRES iterations last time
         self.krylov = options.krylov and self.free.size >= options.krylov_min_dofs
+        # the linear solver factors condensed tangents in their mixed form: ask the assembler
+        # for tangents with the coupling unsummed (needleplan.fem.condensed)
+        self.mixed = prefers_mixed_form(options.linear_solver)
+        self.unsummed = self.mixed and bool(getattr(assembler, "condensed_tangent", False))
         self.history: list[float] = []
         # Residuals below this are round-off (forces of strain ~1e-13 in double precision).
         self.roundoff = 1e3 * np.finfo(float).eps * assembler.force_scale
         self.size = float(np.ptp(assembler.reference_nodes, axis=0).max())
 
+    def tangent(self, u: Array) -> tuple[Array, sp.csr_matrix]:
+        """Internal force and tangent at u (the coupling unsummed when the solver allows)."""
+        if self.unsummed:
+            return self.asm.force_and_tangent(u, summed=False)
+        return self.asm.force_and_tangent(u)
+
     def evaluate(self, u: Array) -> tuple[Array, sp.csr_matrix | None]:
         """Internal force and (unless only forces are needed) tangent at u."""
         if self.opt.reuse_factorization and not self.krylov:
             return self.asm.internal_force(u), None
-        return self.asm.force_and_tangent(u)
+        return self.tangent(u)
 
     def refactor(self, u: Array, K: sp.csr_matrix | None) -> sp.csr_matrix:
-        """Factorize the reduced tangent at u; returns the full tangent used."""
+        """Factorize the reduced tangent at u; returns the tangent used (summed or not)."""
         if K is None:
-            _, K = self.asm.force_and_tangent(u)
-        K_loc = (self.T.T @ K @ self.T).tocsr() if self.T is not None else K
-        K_f = K_loc[self.free]
+            _, K = self.tangent(u)
+        parts = condensed_parts(K) if self.mixed or not is_summed(K) else None
+        if parts is not None and self.T is not None:
+            parts = parts.transformed(self.T)
+        if is_summed(K):
+            K_loc = (self.T.T @ K @ self.T).tocsr() if self.T is not None else K
+            K_fp = K_loc[self.free][:, self.pd]
+        else:  # only the few prescribed columns are assembled
+            assert parts is not None
+            K_loc = parts.local
+            K_fp = parts.block(self.free, self.pd)
         self.fact = None  # free the old factorization before computing the next
         solve = None
         if self.free.size:
-            parts = condensed_parts(K) if prefers_mixed_form(self.opt.linear_solver) else None
-            if parts is not None and self.T is not None:
-                parts = parts.transformed(self.T)
+            if not self.mixed and parts is not None:  # pragma: no cover - unsummed on request only
+                K_loc, parts = parts.matrix(), None
             solve = factorize_free(self.opt.linear_solver, K_loc, self.free, parts)
-        self.fact = Factorization(self.key, solve, K_f[:, self.pd])
+        self.fact = Factorization(self.key, solve, K_fp)
         self.factorizations += 1
         return K
 
@@ -293,17 +313,18 @@ class _Increment:
         if n_f == 0:
             return np.zeros(self.asm.n_dofs)
         full = np.zeros(self.asm.n_dofs)
+        K_times = tangent_operator(K)
 
         def apply(x_f: Array) -> Array:
             full[:] = 0.0
             full[self.free] = x_f
-            return self.local(K @ self.glob(full))[self.free]
+            return self.local(K_times(self.glob(full)))[self.free]
 
         rhs = -r_f
         if self.pd.size:
             g = np.zeros(self.asm.n_dofs)
             g[self.pd] = gap
-            rhs = rhs - self.local(K @ self.glob(g))[self.free]
+            rhs = rhs - self.local(K_times(self.glob(g)))[self.free]
         if not float(np.linalg.norm(rhs)) > 0.0:
             return np.zeros(self.asm.n_dofs)
         solve = self.fact.solve

@@ -147,8 +147,15 @@ class NodalVolumeAssembler(Assembler):
         fe = ((f + pbar[:, None, None] * dtheta) * self.V[:, None, None]).reshape(-1, 12)
         return np.bincount(self.element_dofs.ravel(), weights=fe.ravel(), minlength=self.n_dofs)
 
-    def force_and_tangent(self, u: Array) -> tuple[Array, sp.csr_matrix]:
-        """Internal forces (3n,) N and the consistent tangent (3n, 3n) N/mm."""
+    #: it gives tangents with the coupling unsummed on request (see needleplan.fem.condensed)
+    condensed_tangent = True
+
+    def force_and_tangent(self, u: Array, summed: bool = True) -> tuple[Array, sp.csr_matrix]:
+        """Internal forces (3n,) N and the consistent tangent (3n, 3n) N/mm.
+
+        The tangent carries its condensed parts; ``summed=False``: the matrix is the one-ring
+        part only, marked unsummed (:mod:`needleplan.fem.condensed`), when parts exist.
+        """
         F = self.deformation_gradient(u)
         f, _ = self.material.element_kernels(F, self.G, self._zero, self.mu, want_tangent=False)
         theta, dtheta, _ = self.material.volumetric_measure(F, self.G, want_second=False)
@@ -182,9 +189,13 @@ class NodalVolumeAssembler(Assembler):
             (b_data, self._b_indices, self._b_indptr), shape=(self.n_groups, self.n_dofs)
         )
         weights = (1.0 - self.beta) * self.group_lam / self.group_volume
+        has_parts = self.beta < 1.0 and bool(np.all(weights > 0))
+        if has_parts and not summed:
+            local = local.tocsr()
+            return force, attach_parts(local, CondensedParts(local, B, weights), summed=False)
         coupling = (B.T @ (sp.diags(weights) @ B)).tocsr()
         K = (local + coupling).tocsr()
-        if self.beta < 1.0 and np.all(weights > 0):
+        if has_parts:
             # the one-ring parts, for solvers that factor the mixed form (fem.condensed)
             attach_parts(K, CondensedParts(local.tocsr(), B, weights))
         return force, K
