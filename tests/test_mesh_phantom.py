@@ -232,3 +232,22 @@ def test_with_targets_moves_a_following_band():
     assert sc.mesh.band_box(sc.targets.points_mm) == (45.0, 30.0, 6.0)
     assert moved.mesh.band_box(moved.targets.points_mm) == (20.0, 40.0, 6.0)
     assert moved.targets.points_mm == [[20.0, 30.0, 40.0]]
+
+
+def test_band_preset_is_the_band_mesh_and_composes_with_refinement():
+    from needleplan.scenario import load_scenario
+
+    band = ["mesh.band={half_width_mm=10,element_size_mm=5}", "mesh.axial_element_size_mm=6.5"]
+    preset = load_scenario(None, ["mesh.preset=band", "mesh.element_size_mm=8"]).mesh
+    explicit = load_scenario(None, band).mesh
+    assert preset.element_size_mm == 13.0 and preset.band == explicit.band
+    targets = load_scenario(None, []).targets.points_mm
+    a, b = preset.load(targets_mm=targets), explicit.load(targets_mm=targets)
+    assert a.n_nodes == b.n_nodes and np.array_equal(a.tets, b.tets)
+    coarse = load_scenario(None, []).mesh.load(targets_mm=targets)
+    assert a.n_nodes > 3 * coarse.n_nodes  # the band is there
+    # the preset leaves the refinement alone: preset + refinement 1.5 = the refined band mesh
+    fine = load_scenario(None, ["mesh.preset=band", "mesh.refinement=1.5"]).mesh
+    ref = load_scenario(None, [*band, "mesh.refinement=1.5"]).mesh
+    assert fine.refinement == 1.5
+    assert fine.load(targets_mm=targets).n_nodes == ref.load(targets_mm=targets).n_nodes

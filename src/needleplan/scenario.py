@@ -81,13 +81,21 @@ class BandConfig(_Model):
 #: Named resolutions of the phantom: the fields a ``mesh.preset`` sets (over any given value).
 #: "paper": the paper's resolution (Table I: 570 nodes, 2801 tets), reconstructed as the 13 mm
 #: BCC phantom (653 nodes, 2480 tets; 570 nodes free with the bottom face held), uniform.
+#: "band": 13 mm far away, 5 mm cells in a band 10 mm either side of the needle paths to the
+#: targets and 6.5 mm along the needle (about 2600 nodes for set 5), the resolution at which the
+#: answers converge within 1-2 % (docs/convergence.md); ``mesh.refinement`` still applies.
 MESH_PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
         "element_size_mm": 13.0,
         "refinement": 1.0,
         "band": None,
         "axial_element_size_mm": None,
-    }
+    },
+    "band": {
+        "element_size_mm": 13.0,
+        "band": {"half_width_mm": 10.0, "element_size_mm": 5.0},
+        "axial_element_size_mm": 6.5,
+    },
 }
 
 
@@ -109,7 +117,7 @@ class PhantomMesh(_Model):
     band: BandConfig | None = None
     refinement: Annotated[float, Field(gt=0, le=16, allow_inf_nan=False)] = 1.0
     snap_interface: bool = True
-    preset: Literal["paper"] | None = None
+    preset: Literal["paper", "band"] | None = None
 
     @model_validator(mode="before")
     @classmethod
