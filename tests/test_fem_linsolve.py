@@ -249,3 +249,18 @@ def test_dropped_free_block_factor_is_released_at_once(monkeypatch, rng):
     assert s.analyses == 1 and s.factorizations == 2
     b = rng.standard_normal(free.size)
     np.testing.assert_allclose(f(b), np.linalg.solve(2.0 * A.toarray()[20:, 20:], b), atol=1e-10)
+
+
+@pytest.mark.parametrize("first", ["needleplan.fem.pardiso", "needleplan.fem.linsolve"])
+def test_every_builtin_solver_is_registered_whichever_module_is_imported_first(first):
+    import subprocess
+    import sys
+
+    code = (
+        f"import {first}\n"
+        "from needleplan.fem.linsolve import get_linear_solver, linear_solver_names\n"
+        "print(linear_solver_names(), type(get_linear_solver('pardiso')).__name__)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "['auto', 'pardiso', 'scipy'] PardisoSolver"

@@ -542,11 +542,14 @@ _EVER_FREE: OrderedDict[int, NDArray[np.bool_]] = OrderedDict()
 
 
 def _register_builtins() -> None:
-    from needleplan.fem.pardiso import PardisoSolver
+    from needleplan.fem import pardiso
 
     register_linear_solver("scipy", ScipySolver())
-    register_linear_solver("pardiso", PardisoSolver())
     register_linear_solver("auto", AutoSolver())
+    # When pardiso is imported first, it is only half-built here (it imported this module);
+    # it registers itself once built.
+    if hasattr(pardiso, "PardisoSolver"):
+        register_linear_solver("pardiso", pardiso.PardisoSolver())
 
 
 _register_builtins()

@@ -438,3 +438,13 @@ class _HandleSolve:
         x = self.h.call(33, None, rhs)
         assert x is not None
         return np.ascontiguousarray(x)
+
+
+def _register() -> None:
+    from needleplan.fem import linsolve
+
+    if "pardiso" not in linsolve._REGISTRY:
+        linsolve.register_linear_solver("pardiso", PardisoSolver())
+
+
+_register()
