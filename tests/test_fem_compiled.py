@@ -70,3 +70,45 @@ def test_compiled_path_only_for_its_materials_and_can_be_switched_off(monkeypatc
     monkeypatch.setattr(compiled_mod, "_TRIED", True)
     monkeypatch.delenv("NEEDLEPLAN_NUMBA")
     assert kernel_for(asm) is None  # numba missing: the numpy path
+
+
+@pytest.mark.parametrize("material", [NeoHookean, LinearElastic])
+@pytest.mark.parametrize("beta", [0.0, 0.2])
+def test_compiled_nodal_volume_element_matches_numpy(material, beta, rng, monkeypatch):
+    from needleplan.fem.condensed import condensed_parts
+    from needleplan.fem.nodal_volume import NodalVolumeAssembler
+
+    mesh = box_with_ellipsoid(element_size_mm=15.0)
+    lam = np.where(mesh.regions == 1, 0.98, 0.33)
+    mu = np.where(mesh.regions == 1, 0.0201, 0.0067)
+    asm = NodalVolumeAssembler(mesh.nodes, mesh.tets, material(lam=lam, mu=mu), beta)
+    x = mesh.nodes
+    u = 0.5 * np.sin(x / 17.0) * (x[:, 2:3] / 60.0) + 0.05 * rng.standard_normal(x.shape)
+    u = u.reshape(-1)
+    f, K = asm.force_and_tangent(u)
+    g = asm.internal_force(u)
+    with monkeypatch.context() as m:
+        m.setenv("NEEDLEPLAN_NUMBA", "0")
+        assert asm._compiled() is None
+        f_ref, K_ref = asm.force_and_tangent(u)
+        g_ref = asm.internal_force(u)
+    scale_f, scale_K = np.abs(f_ref).max(), abs(K_ref).max()
+    assert scale_f > 1e-4 and asm._compiled() is not None
+    np.testing.assert_allclose(f, f_ref, rtol=0, atol=1e-12 * scale_f)
+    np.testing.assert_allclose(g, g_ref, rtol=0, atol=1e-12 * scale_f)
+    assert abs(K - K_ref).max() <= 1e-12 * scale_K
+    a, b = condensed_parts(K), condensed_parts(K_ref)
+    assert abs(a.C - b.C).max() <= 1e-12 * abs(b.C).max()
+
+
+def test_compiled_nodal_volume_element_reports_inversion():
+    from needleplan.fem.nodal_volume import NodalVolumeAssembler
+
+    mesh = box_with_ellipsoid(element_size_mm=15.0)
+    asm = NodalVolumeAssembler(mesh.nodes, mesh.tets, NeoHookean(lam=0.5, mu=0.01))
+    u = np.zeros_like(mesh.nodes)
+    u[:, 2] = -2.0 * mesh.nodes[:, 2]  # z -> -z: every element inverted
+    with pytest.raises(ElementInversionError):
+        asm.force_and_tangent(u.reshape(-1))
+    with pytest.raises(ElementInversionError):
+        asm.internal_force(u.reshape(-1))

@@ -113,7 +113,115 @@ def _compile() -> Any:
                                     val += gg
                                 data[coo_to_csr[row + 3 * b + k]] += ve * val
 
-    return assemble
+    @numba.njit(cache=True, fastmath=False, nogil=True)
+    def volume_measure(u, tets, G, neo, theta):
+        """theta_e = J - 1 (neo-Hookean) or tr eps (linear) of every element; returns min J."""
+        m = tets.shape[0]
+        F = np.empty((3, 3))
+        J_min = np.inf
+        for e in range(m):
+            for i in range(3):
+                for j in range(3):
+                    F[i, j] = 1.0 if i == j else 0.0
+            for a in range(4):
+                node = tets[e, a]
+                for i in range(3):
+                    ua = u[3 * node + i]
+                    for j in range(3):
+                        F[i, j] += ua * G[e, a, j]
+            J = (
+                F[0, 0] * (F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1])
+                + F[0, 1] * (F[1, 2] * F[2, 0] - F[1, 0] * F[2, 2])
+                + F[0, 2] * (F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0])
+            )
+            J_min = min(J_min, J)
+            theta[e] = J - 1.0 if neo else F[0, 0] + F[1, 1] + F[2, 2] - 3.0
+        return J_min
+
+    @numba.njit(cache=True, fastmath=False, nogil=True)
+    def assemble_pressure(
+        u, tets, G, V, mu, p, beta_lam, neo, coo_to_csr, want_K, force, data, dtheta
+    ):
+        """The nodal-volume element: deviatoric part (lambda = 0) plus the element pressure p.
+
+        ``f_ai = f_dev + p dtheta_ai`` with ``dtheta = J s`` (neo-Hookean) or ``G`` (linear);
+        ``K = mu (G_a . G_b) d_ik + c1 s_ak s_bi + c2 s_ai s_bk`` with ``c1 = mu - p J``,
+        ``c2 = p J + beta lambda J^2`` (linear: s = G, c1 = mu, c2 = beta lambda).
+        """
+        m = tets.shape[0]
+        F = np.empty((3, 3))
+        Fi = np.empty((3, 3))
+        s = np.empty((4, 3))
+        fe = np.empty((4, 3))
+        for e in range(m):
+            for i in range(3):
+                for j in range(3):
+                    F[i, j] = 1.0 if i == j else 0.0
+            for a in range(4):
+                node = tets[e, a]
+                for i in range(3):
+                    ua = u[3 * node + i]
+                    for j in range(3):
+                        F[i, j] += ua * G[e, a, j]
+            mm, ve, pe = mu[e], V[e], p[e]
+            if neo:
+                A0 = F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1]
+                A1 = F[1, 2] * F[2, 0] - F[1, 0] * F[2, 2]
+                A2 = F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0]
+                J = F[0, 0] * A0 + F[0, 1] * A1 + F[0, 2] * A2
+                inv = 1.0 / J
+                Fi[0, 0], Fi[1, 0], Fi[2, 0] = A0 * inv, A1 * inv, A2 * inv
+                Fi[0, 1] = (F[0, 2] * F[2, 1] - F[0, 1] * F[2, 2]) * inv
+                Fi[1, 1] = (F[0, 0] * F[2, 2] - F[0, 2] * F[2, 0]) * inv
+                Fi[2, 1] = (F[0, 1] * F[2, 0] - F[0, 0] * F[2, 1]) * inv
+                Fi[0, 2] = (F[0, 1] * F[1, 2] - F[0, 2] * F[1, 1]) * inv
+                Fi[1, 2] = (F[0, 2] * F[1, 0] - F[0, 0] * F[1, 2]) * inv
+                Fi[2, 2] = (F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]) * inv
+                for a in range(4):
+                    for i in range(3):
+                        acc = 0.0
+                        gf = 0.0
+                        for k in range(3):
+                            acc += G[e, a, k] * Fi[k, i]
+                            gf += G[e, a, k] * F[i, k]
+                        s[a, i] = acc
+                        dtheta[e, a, i] = J * acc
+                        fe[a, i] = mm * gf - mm * acc + pe * J * acc
+                c1 = mm - pe * J
+                c2 = pe * J + beta_lam[e] * J * J
+            else:
+                for a in range(4):
+                    for i in range(3):
+                        s[a, i] = G[e, a, i]
+                        dtheta[e, a, i] = G[e, a, i]
+                        acc = 0.0
+                        for k in range(3):
+                            eps = 0.5 * (F[i, k] + F[k, i]) - (1.0 if i == k else 0.0)
+                            acc += 2.0 * mm * eps * G[e, a, k]
+                        fe[a, i] = acc + pe * G[e, a, i]
+                c1 = mm
+                c2 = beta_lam[e]
+            for a in range(4):
+                node = tets[e, a]
+                for i in range(3):
+                    force[3 * node + i] += ve * fe[a, i]
+            if want_K:
+                base = 144 * e
+                for a in range(4):
+                    for i in range(3):
+                        row = base + 12 * (3 * a + i)
+                        for b in range(4):
+                            gg = 0.0
+                            for k in range(3):
+                                gg += G[e, a, k] * G[e, b, k]
+                            gg *= mm
+                            for k in range(3):
+                                val = c1 * s[a, k] * s[b, i] + c2 * s[a, i] * s[b, k]
+                                if i == k:
+                                    val += gg
+                                data[coo_to_csr[row + 3 * b + k]] += ve * val
+
+    return assemble, volume_measure, assemble_pressure
 
 
 def numba_available() -> bool:
@@ -136,14 +244,78 @@ def _kernel() -> Any:
 
 def kernel_for(asm: Any) -> Callable[[Array, bool], tuple[Array, sp.csr_matrix | None]] | None:
     """The compiled ``(u, want_tangent) -> (force, tangent)`` of ``asm``, or None (numpy path)."""
+    kern = _usable_kernels(asm)
+    if kern is None:
+        return None
+    return lambda u, want_tangent: compiled_force_and_tangent(asm, u, want_tangent, kern[0])
+
+
+def _usable_kernels(asm: Any) -> Any:
     if os.environ.get("NEEDLEPLAN_NUMBA", "1") == "0":
         return None
     if type(asm.material) not in (NeoHookean, LinearElastic):
         return None
-    kern = _kernel()
-    if kern is None:
-        return None
-    return lambda u, want_tangent: compiled_force_and_tangent(asm, u, want_tangent, kern)
+    return _kernel()
+
+
+class NodalVolumeKernels:
+    """The compiled parts of the nodal-volume element (:mod:`needleplan.fem.nodal_volume`).
+
+    ``theta(u)``: the volume measure (m,) of every element; ``element_terms(u, p, beta_lam,
+    want_tangent)``: forces (3n,) N, the element blocks in the assembler's CSR data order (nnz,)
+    N/mm (or None) and ``dtheta`` (m, 4, 3) 1/mm, for element pressures ``p`` (m,) MPa.
+    """
+
+    def __init__(self, asm: Any, kernels: Any) -> None:
+        self.asm = asm
+        self._volume, self._assemble = kernels[1], kernels[2]
+        self.neo = isinstance(asm.material, NeoHookean)
+
+    def theta(self, u: Array) -> Array:
+        """Volume measure theta_e (m,): J - 1 or tr eps; raises where J <= 0 (neo-Hookean)."""
+        theta = np.empty(self.asm.tets.shape[0])
+        J_min = self._volume(
+            np.ascontiguousarray(u, dtype=np.float64).reshape(-1),
+            self.asm.tets,
+            self.asm.G,
+            self.neo,
+            theta,
+        )
+        if self.neo and not J_min > 0:
+            _check_positive(theta + 1.0)
+        return theta
+
+    def element_terms(
+        self, u: Array, p: Array, beta_lam: Array, want_tangent: bool
+    ) -> tuple[Array, Array | None, Array]:
+        """Forces, element-block CSR data (or None) and dtheta at u for pressures p."""
+        a = self.asm
+        m = a.tets.shape[0]
+        force = np.zeros(a.n_dofs)
+        data = np.zeros(a._nnz if want_tangent else 0)
+        dtheta = np.empty((m, 4, 3))
+        self._assemble(
+            np.ascontiguousarray(u, dtype=np.float64).reshape(-1),
+            a.tets,
+            a.G,
+            a.V,
+            a.mu,
+            np.ascontiguousarray(p, dtype=np.float64),
+            np.ascontiguousarray(beta_lam, dtype=np.float64),
+            self.neo,
+            a._coo_to_csr,
+            bool(want_tangent),
+            force,
+            data,
+            dtheta,
+        )
+        return force, (data if want_tangent else None), dtheta
+
+
+def nodal_volume_kernels_for(asm: Any) -> NodalVolumeKernels | None:
+    """The compiled kernels of a nodal-volume assembler when numba is installed, else None."""
+    kern = _usable_kernels(asm)
+    return None if kern is None else NodalVolumeKernels(asm, kern)
 
 
 def compiled_force_and_tangent(
@@ -153,7 +325,7 @@ def compiled_force_and_tangent(
 
     Raises ElementInversionError where J <= 0, like the numpy path.
     """
-    kern = kernel if kernel is not None else _kernel()
+    kern = kernel if kernel is not None else (_kernel() or (None,))[0]
     if kern is None:
         raise ImportError("the compiled kernels need numba: pip install 'needleplan[fast]'")
     m = asm.tets.shape[0]

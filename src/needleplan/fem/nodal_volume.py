@@ -33,6 +33,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from needleplan.fem.assembly import Assembler, csr_pattern
+from needleplan.fem.compiled import NodalVolumeKernels, nodal_volume_kernels_for
 from needleplan.fem.condensed import CondensedParts, attach_parts
 from needleplan.fem.materials import Material, isotropic_stiffness
 
@@ -138,8 +139,21 @@ class NodalVolumeAssembler(Assembler):
         return (1.0 - self.beta) * pbar + self.beta * self.lam * theta
 
     # ------------------------------------------------------------------ global quantities
+    def _compiled(self) -> NodalVolumeKernels | None:
+        # looked up per call (cheap), so NEEDLEPLAN_NUMBA=0 and pickling behave as for Assembler
+        return nodal_volume_kernels_for(self)
+
+    def _compiled_terms(
+        self, kern: NodalVolumeKernels, u: Array, want_tangent: bool
+    ) -> tuple[Array, Array | None, Array]:
+        theta = kern.theta(u)
+        pbar = self._element_pressure(self._average(theta), theta)
+        return kern.element_terms(u, pbar, self.beta * self.lam, want_tangent)
+
     def internal_force(self, u: Array) -> Array:
         """Internal nodal forces (3n,) N."""
+        if (kern := self._compiled()) is not None:  # numba, when installed
+            return self._compiled_terms(kern, u, False)[0]
         F = self.deformation_gradient(u)
         f, _ = self.material.element_kernels(F, self.G, self._zero, self.mu, want_tangent=False)
         theta, dtheta, _ = self.material.volumetric_measure(F, self.G, want_second=False)
@@ -147,15 +161,8 @@ class NodalVolumeAssembler(Assembler):
         fe = ((f + pbar[:, None, None] * dtheta) * self.V[:, None, None]).reshape(-1, 12)
         return np.bincount(self.element_dofs.ravel(), weights=fe.ravel(), minlength=self.n_dofs)
 
-    #: it gives tangents with the coupling unsummed on request (see needleplan.fem.condensed)
-    condensed_tangent = True
-
-    def force_and_tangent(self, u: Array, summed: bool = True) -> tuple[Array, sp.csr_matrix]:
-        """Internal forces (3n,) N and the consistent tangent (3n, 3n) N/mm.
-
-        The tangent carries its condensed parts; ``summed=False``: the matrix is the one-ring
-        part only, marked unsummed (:mod:`needleplan.fem.condensed`), when parts exist.
-        """
+    def _numpy_terms(self, u: Array) -> tuple[Array, Array, Array]:
+        """Forces (3n,) N, element-block CSR data (nnz,) N/mm and dtheta (m, 4, 3) at u."""
         F = self.deformation_gradient(u)
         f, _ = self.material.element_kernels(F, self.G, self._zero, self.mu, want_tangent=False)
         theta, dtheta, _ = self.material.volumetric_measure(F, self.G, want_second=False)
@@ -180,6 +187,21 @@ class NodalVolumeAssembler(Assembler):
         Ke = isotropic_stiffness(self.G, s, self.mu, c1, c2).reshape(-1, 144)
         Ke = Ke * self.V[:, None]
         data = np.bincount(self._coo_to_csr, weights=Ke.ravel(), minlength=self._nnz)
+        return force, data, dtheta
+
+    #: it gives tangents with the coupling unsummed on request (see needleplan.fem.condensed)
+    condensed_tangent = True
+
+    def force_and_tangent(self, u: Array, summed: bool = True) -> tuple[Array, sp.csr_matrix]:
+        """Internal forces (3n,) N and the consistent tangent (3n, 3n) N/mm.
+
+        The tangent carries its condensed parts; ``summed=False``: the matrix is the one-ring
+        part only, marked unsummed (:mod:`needleplan.fem.condensed`), when parts exist.
+        """
+        if (kern := self._compiled()) is not None:  # numba, when installed
+            force, data, dtheta = self._compiled_terms(kern, u, True)
+        else:
+            force, data, dtheta = self._numpy_terms(u)
         local = sp.csr_matrix(
             (data, self._indices, self._indptr), shape=(self.n_dofs, self.n_dofs), copy=False
         )
