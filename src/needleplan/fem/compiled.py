@@ -1,15 +1,19 @@
 """Compiled P1-tetrahedron kernels (optional: numba) for the neo-Hookean and linear materials.
 
-One fused loop per element computes F, J, the nodal forces and the 12 x 12 stiffness and
-scatters them straight into the global force vector and the CSR data of the fixed pattern, so
-no (m, 4, 3, 4, 3) temporaries are built. The formulas are those of
+One loop computes every element's volume measure (``J - 1``, or ``tr eps`` for the linear
+law), a second, fused one the nodal forces and the 12 x 12 stiffness for given element
+pressures ``p`` and scatters them straight into the global force vector and the CSR data of the
+fixed pattern, so no (m, 4, 3, 4, 3) temporaries are built. The formulas are those of
 :meth:`needleplan.fem.materials.NeoHookean.element_kernels` and
-:meth:`~needleplan.fem.materials.LinearElastic.element_kernels` (spatial form):
+:meth:`~needleplan.fem.materials.LinearElastic.element_kernels` (spatial form) with the
+volumetric part written through the pressure:
 
-``f_ai = mu (G F^T)_ai + (lambda J (J - 1) - mu) s_ai``,
+``f_ai = mu (G F^T)_ai - mu s_ai + p J s_ai``,
 ``K_aibk = mu (G_a . G_b) d_ik + c1 s_ak s_bi + c2 s_ai s_bk`` with ``s = G F^-1``,
-``c1 = mu - lambda J (J - 1)``, ``c2 = lambda J (2 J - 1)`` (linear: s = G, c1 = mu,
-c2 = lambda, ``f = sigma G``).
+``c1 = mu - p J``, ``c2 = p J + b J^2`` (linear: s = G, ``f = 2 mu eps G + p G``, c1 = mu,
+c2 = b). Plain tets have ``p = lambda (J - 1)`` (linear: ``lambda tr eps``) and
+``b = lambda``, which gives ``c1 = mu - lambda J (J - 1)`` and ``c2 = lambda J (2 J - 1)``;
+the nodal-volume tet has the averaged pressure and ``b = beta lambda``.
 
 :func:`kernel_for` gives the compiled path of an :class:`~needleplan.fem.assembly.Assembler`
 when numba is installed (``pip install 'needleplan[fast]'``) and its material is exactly one
@@ -36,82 +40,18 @@ _TRIED = False
 def _compile() -> Any:
     import numba
 
-    @numba.njit(cache=True, fastmath=False, nogil=True)
-    def assemble(u, tets, G, V, lam, mu, neo, coo_to_csr, want_K, force, data, J_out):
-        m = tets.shape[0]
-        F = np.empty((3, 3))
-        Fi = np.empty((3, 3))
-        s = np.empty((4, 3))
-        fe = np.empty((4, 3))
-        for e in range(m):
+    @numba.njit(cache=True, fastmath=False, nogil=True, inline="always")
+    def deformation_gradient(e, u, tets, G, F):
+        """F = I + sum_a u_a (x) G_a of element e, into F (3, 3)."""
+        for i in range(3):
+            for j in range(3):
+                F[i, j] = 1.0 if i == j else 0.0
+        for a in range(4):
+            node = tets[e, a]
             for i in range(3):
+                ua = u[3 * node + i]
                 for j in range(3):
-                    F[i, j] = 1.0 if i == j else 0.0
-            for a in range(4):
-                node = tets[e, a]
-                for i in range(3):
-                    ua = u[3 * node + i]
-                    for j in range(3):
-                        F[i, j] += ua * G[e, a, j]
-            A0 = F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1]
-            A1 = F[1, 2] * F[2, 0] - F[1, 0] * F[2, 2]
-            A2 = F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0]
-            J = F[0, 0] * A0 + F[0, 1] * A1 + F[0, 2] * A2
-            J_out[e] = J
-            lm, mm, ve = lam[e], mu[e], V[e]
-            if neo:
-                inv = 1.0 / J
-                Fi[0, 0], Fi[1, 0], Fi[2, 0] = A0 * inv, A1 * inv, A2 * inv
-                Fi[0, 1] = (F[0, 2] * F[2, 1] - F[0, 1] * F[2, 2]) * inv
-                Fi[1, 1] = (F[0, 0] * F[2, 2] - F[0, 2] * F[2, 0]) * inv
-                Fi[2, 1] = (F[0, 1] * F[2, 0] - F[0, 0] * F[2, 1]) * inv
-                Fi[0, 2] = (F[0, 1] * F[1, 2] - F[0, 2] * F[1, 1]) * inv
-                Fi[1, 2] = (F[0, 2] * F[1, 0] - F[0, 0] * F[1, 2]) * inv
-                Fi[2, 2] = (F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]) * inv
-                coef = lm * J * (J - 1.0)
-                for a in range(4):
-                    for i in range(3):
-                        acc = 0.0
-                        gf = 0.0
-                        for k in range(3):
-                            acc += G[e, a, k] * Fi[k, i]
-                            gf += G[e, a, k] * F[i, k]
-                        s[a, i] = acc
-                        fe[a, i] = mm * gf + (coef - mm) * acc
-                c1 = mm - coef
-                c2 = lm * J * (2.0 * J - 1.0)
-            else:
-                tr = F[0, 0] + F[1, 1] + F[2, 2] - 3.0
-                for a in range(4):
-                    for i in range(3):
-                        s[a, i] = G[e, a, i]
-                        acc = 0.0
-                        for k in range(3):
-                            eps = 0.5 * (F[i, k] + F[k, i]) - (1.0 if i == k else 0.0)
-                            sig = 2.0 * mm * eps + (lm * tr if i == k else 0.0)
-                            acc += sig * G[e, a, k]
-                        fe[a, i] = acc
-                c1 = mm
-                c2 = lm
-            for a in range(4):
-                node = tets[e, a]
-                for i in range(3):
-                    force[3 * node + i] += ve * fe[a, i]
-            if want_K:
-                base = 144 * e
-                for a in range(4):
-                    for i in range(3):
-                        row = base + 12 * (3 * a + i)
-                        for b in range(4):
-                            gg = 0.0
-                            for k in range(3):
-                                gg += G[e, a, k] * G[e, b, k]
-                            gg *= mm
-                            for k in range(3):
-                                val = c1 * s[a, k] * s[b, i] + c2 * s[a, i] * s[b, k]
-                                if i == k:
-                                    val += gg
-                                data[coo_to_csr[row + 3 * b + k]] += ve * val
+                    F[i, j] += ua * G[e, a, j]
 
     @numba.njit(cache=True, fastmath=False, nogil=True)
     def volume_measure(u, tets, G, neo, theta):
@@ -120,15 +60,7 @@ def _compile() -> Any:
         F = np.empty((3, 3))
         J_min = np.inf
         for e in range(m):
-            for i in range(3):
-                for j in range(3):
-                    F[i, j] = 1.0 if i == j else 0.0
-            for a in range(4):
-                node = tets[e, a]
-                for i in range(3):
-                    ua = u[3 * node + i]
-                    for j in range(3):
-                        F[i, j] += ua * G[e, a, j]
+            deformation_gradient(e, u, tets, G, F)
             J = (
                 F[0, 0] * (F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1])
                 + F[0, 1] * (F[1, 2] * F[2, 0] - F[1, 0] * F[2, 2])
@@ -142,7 +74,7 @@ def _compile() -> Any:
     def assemble_pressure(
         u, tets, G, V, mu, p, beta_lam, neo, coo_to_csr, want_K, force, data, dtheta
     ):
-        """The nodal-volume element: deviatoric part (lambda = 0) plus the element pressure p.
+        """Element forces and blocks: deviatoric part (lambda = 0) plus the element pressure p.
 
         ``f_ai = f_dev + p dtheta_ai`` with ``dtheta = J s`` (neo-Hookean) or ``G`` (linear);
         ``K = mu (G_a . G_b) d_ik + c1 s_ak s_bi + c2 s_ai s_bk`` with ``c1 = mu - p J``,
@@ -154,15 +86,7 @@ def _compile() -> Any:
         s = np.empty((4, 3))
         fe = np.empty((4, 3))
         for e in range(m):
-            for i in range(3):
-                for j in range(3):
-                    F[i, j] = 1.0 if i == j else 0.0
-            for a in range(4):
-                node = tets[e, a]
-                for i in range(3):
-                    ua = u[3 * node + i]
-                    for j in range(3):
-                        F[i, j] += ua * G[e, a, j]
+            deformation_gradient(e, u, tets, G, F)
             mm, ve, pe = mu[e], V[e], p[e]
             if neo:
                 A0 = F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1]
@@ -221,7 +145,7 @@ def _compile() -> Any:
                                     val += gg
                                 data[coo_to_csr[row + 3 * b + k]] += ve * val
 
-    return assemble, volume_measure, assemble_pressure
+    return volume_measure, assemble_pressure
 
 
 def numba_available() -> bool:
@@ -247,7 +171,7 @@ def kernel_for(asm: Any) -> Callable[[Array, bool], tuple[Array, sp.csr_matrix |
     kern = _usable_kernels(asm)
     if kern is None:
         return None
-    return lambda u, want_tangent: compiled_force_and_tangent(asm, u, want_tangent, kern[0])
+    return lambda u, want_tangent: compiled_force_and_tangent(asm, u, want_tangent, kern)
 
 
 def _usable_kernels(asm: Any) -> Any:
@@ -259,7 +183,7 @@ def _usable_kernels(asm: Any) -> Any:
 
 
 class NodalVolumeKernels:
-    """The compiled parts of the nodal-volume element (:mod:`needleplan.fem.nodal_volume`).
+    """The compiled element terms for given element pressures (plain and nodal-volume tets).
 
     ``theta(u)``: the volume measure (m,) of every element; ``element_terms(u, p, beta_lam,
     want_tangent)``: forces (3n,) N, the element blocks in the assembler's CSR data order (nnz,)
@@ -268,7 +192,7 @@ class NodalVolumeKernels:
 
     def __init__(self, asm: Any, kernels: Any) -> None:
         self.asm = asm
-        self._volume, self._assemble = kernels[1], kernels[2]
+        self._volume, self._assemble = kernels
         self.neo = isinstance(asm.material, NeoHookean)
 
     def theta(self, u: Array) -> Array:
@@ -319,35 +243,20 @@ def nodal_volume_kernels_for(asm: Any) -> NodalVolumeKernels | None:
 
 
 def compiled_force_and_tangent(
-    asm: Any, u: Array, want_tangent: bool, kernel: Any = None
+    asm: Any, u: Array, want_tangent: bool, kernels: Any = None
 ) -> tuple[Array, sp.csr_matrix | None]:
     """Internal forces (3n,) N and (if wanted) the CSR tangent N/mm of ``asm`` at u (n, 3) mm.
 
-    Raises ElementInversionError where J <= 0, like the numpy path.
+    Plain tets: the element pressure is ``lambda theta``. Raises ElementInversionError where
+    J <= 0, like the numpy path.
     """
-    kern = kernel if kernel is not None else (_kernel() or (None,))[0]
+    kern = kernels if kernels is not None else _kernel()
     if kern is None:
         raise ImportError("the compiled kernels need numba: pip install 'needleplan[fast]'")
-    m = asm.tets.shape[0]
-    force = np.zeros(asm.n_dofs)
-    data = np.zeros(asm._nnz if want_tangent else 0)
-    J = np.empty(m)
-    kern(
-        np.ascontiguousarray(u, dtype=np.float64).reshape(-1),
-        asm.tets,
-        asm.G,
-        asm.V,
-        asm.lam,
-        asm.mu,
-        isinstance(asm.material, NeoHookean),
-        asm._coo_to_csr,
-        bool(want_tangent),
-        force,
-        data,
-        J,
-    )
-    _check_positive(J)
-    if not want_tangent:
+    k = NodalVolumeKernels(asm, kern)
+    theta = k.theta(u)
+    force, data, _ = k.element_terms(u, asm.lam * theta, asm.lam, want_tangent)
+    if data is None:
         return force, None
     matrix = sp.csr_matrix(
         (data, asm._indices, asm._indptr), shape=(asm.n_dofs, asm.n_dofs), copy=False
