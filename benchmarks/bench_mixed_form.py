@@ -10,8 +10,8 @@ for SuperLU (scipy's, with the ordering that ``"auto"`` resolves to: METIS when 
 installed, else MMD) and, when installed, Pardiso; on the default uniform mesh and on the band
 mesh of docs/convergence.md (``mesh.band={half_width_mm=10,element_size_mm=5}``, axial 6.5 mm).
 
-Usage: ``python benchmarks/bench_mixed_form.py [--repeats 3] [--meshes default,band]``.
-Writes ``results/bench_mixed_form.json`` and ``.md``.
+Usage: ``python benchmarks/bench_mixed_form.py [--repeats 3] [--meshes default,band]
+[--name bench_mixed_form]``. Writes ``results/<name>.json`` and ``.md``.
 """
 
 from __future__ import annotations
@@ -96,6 +96,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--meshes", default="default,band")
+    parser.add_argument("--name", default="bench_mixed_form", help="results file name")
     args = parser.parse_args(argv)
     from needleplan.fem.pardiso import pardiso_available
 
@@ -123,7 +124,8 @@ def main(argv: list[str] | None = None) -> None:
     lines = [
         f"{info['date_utc']}, revision {info['revision']}, {info['cpus']} CPUs (load "
         f"{info['load_avg_1min']:.1f} at start), one thread per run; "
-        f"`python benchmarks/bench_mixed_form.py --repeats {args.repeats} --meshes {args.meshes}`",
+        f"`python benchmarks/bench_mixed_form.py --repeats {args.repeats} --meshes {args.meshes} "
+        f"--name {args.name}` ({sys.executable})",
         "",
         "Set 5, un-optimized pose, nodal-volume tets, embedded needle. Wall time of "
         "`needleplan.simulate` per insertion; baseline = the condensed form, same solver, "
@@ -142,7 +144,7 @@ def main(argv: list[str] | None = None) -> None:
             f"{first['factorizations']} | {first['solves']} | {r['error_mm']:.4f} | "
             f"{r['target_diff_mm']:.1e} |"
         )
-    write_results("bench_mixed_form", {"machine": info, "rows": rows}, lines)
+    write_results(args.name, {"machine": info, "rows": rows}, lines)
     print("\n".join(lines))
 
 
