@@ -13,7 +13,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from needleplan.fem.condensed import attach_parts, condensed_parts, is_summed
+from needleplan.fem.condensed import attach_parts, condensed_parts, force_and_tangent, is_summed
 
 Array = NDArray[np.float64]
 
@@ -37,11 +37,7 @@ class AugmentedAssembler:
 
     def force_and_tangent(self, u: Array, summed: bool = True) -> tuple[Array, sp.csr_matrix]:
         """Internal forces (3n,) N and tangent (3n, 3n) N/mm (``summed``: see the base's)."""
-        f, K = (
-            self.base.force_and_tangent(u, summed=False)
-            if not summed
-            else (self.base.force_and_tangent(u))
-        )
+        f, K = force_and_tangent(self.base, u, summed)
         K_total = (K + self.A).tocsr()
         parts = condensed_parts(K)
         if parts is not None:

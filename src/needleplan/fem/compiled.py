@@ -182,7 +182,7 @@ def _usable_kernels(asm: Any) -> Any:
     return _kernel()
 
 
-class NodalVolumeKernels:
+class PressureKernels:
     """The compiled element terms for given element pressures (plain and nodal-volume tets).
 
     ``theta(u)``: the volume measure (m,) of every element; ``element_terms(u, p, beta_lam,
@@ -236,10 +236,10 @@ class NodalVolumeKernels:
         return force, (data if want_tangent else None), dtheta
 
 
-def nodal_volume_kernels_for(asm: Any) -> NodalVolumeKernels | None:
+def pressure_kernels_for(asm: Any) -> PressureKernels | None:
     """The compiled kernels of a nodal-volume assembler when numba is installed, else None."""
     kern = _usable_kernels(asm)
-    return None if kern is None else NodalVolumeKernels(asm, kern)
+    return None if kern is None else PressureKernels(asm, kern)
 
 
 def compiled_force_and_tangent(
@@ -253,7 +253,7 @@ def compiled_force_and_tangent(
     kern = kernels if kernels is not None else _kernel()
     if kern is None:
         raise ImportError("the compiled kernels need numba: pip install 'needleplan[fast]'")
-    k = NodalVolumeKernels(asm, kern)
+    k = PressureKernels(asm, kern)
     theta = k.theta(u)
     force, data, _ = k.element_terms(u, asm.lam * theta, asm.lam, want_tangent)
     if data is None:

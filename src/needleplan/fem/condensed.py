@@ -122,6 +122,16 @@ def summed_matrix(K: sp.csr_matrix) -> sp.csr_matrix:
     return attach_parts(parts.matrix(), parts)
 
 
+def force_and_tangent(asm: object, u: Array, summed: bool = True) -> tuple[Array, sp.csr_matrix]:
+    """``asm.force_and_tangent(u)``, asking for the coupling unsummed when ``summed`` is False.
+
+    The keyword is passed only then, so assemblers without condensed parts need not know it.
+    """
+    if summed:
+        return asm.force_and_tangent(u)  # type: ignore[attr-defined]
+    return asm.force_and_tangent(u, summed=False)  # type: ignore[attr-defined]
+
+
 def tangent_operator(K: sp.csr_matrix) -> Callable[[Array], Array]:
     """``x -> K x`` for the whole tangent, summed or not."""
     if is_summed(K):

@@ -17,7 +17,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from needleplan.fem.condensed import is_summed
+from needleplan.fem.condensed import force_and_tangent, is_summed
 
 Array = NDArray[np.float64]
 
@@ -48,11 +48,7 @@ class LastEvaluation:
         if self._K is not None and self._hit(u) and (not summed or is_summed(self._K)):
             assert self._f is not None
             return self._f.copy(), self._K
-        f, K = (
-            self.base.force_and_tangent(u)
-            if summed
-            else (self.base.force_and_tangent(u, summed=False))
-        )
+        f, K = force_and_tangent(self.base, u, summed)
         self._u, self._f, self._K = np.array(u, dtype=np.float64), f.copy(), K
         return f, K
 

@@ -24,7 +24,12 @@ from numpy.typing import NDArray
 
 from needleplan.errors import ConvergenceError, ElementInversionError, SolverError
 from needleplan.fem.assembly import Assembler
-from needleplan.fem.condensed import condensed_parts, is_summed, tangent_operator
+from needleplan.fem.condensed import (
+    condensed_parts,
+    force_and_tangent,
+    summed_matrix,
+    tangent_operator,
+)
 from needleplan.fem.constraints import NodalConstraints
 from needleplan.fem.linsolve import LinearSolver, factorize_free, prefers_mixed_form
 
@@ -175,9 +180,7 @@ class _Increment:
 
     def tangent(self, u: Array) -> tuple[Array, sp.csr_matrix]:
         """Internal force and tangent at u (the coupling unsummed when the solver allows)."""
-        if self.unsummed:
-            return self.asm.force_and_tangent(u, summed=False)
-        return self.asm.force_and_tangent(u)
+        return force_and_tangent(self.asm, u, summed=not self.unsummed)
 
     def evaluate(self, u: Array) -> tuple[Array, sp.csr_matrix | None]:
         """Internal force and (unless only forces are needed) tangent at u."""
@@ -189,21 +192,19 @@ class _Increment:
         """Factorize the reduced tangent at u; returns the tangent used (summed or not)."""
         if K is None:
             _, K = self.tangent(u)
-        parts = condensed_parts(K) if self.mixed or not is_summed(K) else None
-        if parts is not None and self.T is not None:
-            parts = parts.transformed(self.T)
-        if is_summed(K):
+        parts = condensed_parts(K) if self.mixed else None
+        if parts is None:
+            K = summed_matrix(K)
             K_loc = (self.T.T @ K @ self.T).tocsr() if self.T is not None else K
             K_fp = K_loc[self.free][:, self.pd]
-        else:  # only the few prescribed columns are assembled
-            assert parts is not None
+        else:  # the mixed factor needs only the parts; the prescribed columns come from them
+            if self.T is not None:
+                parts = parts.transformed(self.T)
             K_loc = parts.local
             K_fp = parts.block(self.free, self.pd)
         self.fact = None  # free the old factorization before computing the next
         solve = None
         if self.free.size:
-            if not self.mixed and parts is not None:  # pragma: no cover - unsummed on request only
-                K_loc, parts = parts.matrix(), None
             solve = factorize_free(self.opt.linear_solver, K_loc, self.free, parts)
         self.fact = Factorization(self.key, solve, K_fp)
         self.factorizations += 1

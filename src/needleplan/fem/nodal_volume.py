@@ -33,7 +33,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from needleplan.fem.assembly import Assembler, csr_pattern
-from needleplan.fem.compiled import NodalVolumeKernels, nodal_volume_kernels_for
+from needleplan.fem.compiled import PressureKernels, pressure_kernels_for
 from needleplan.fem.condensed import CondensedParts, attach_parts
 from needleplan.fem.materials import Material, isotropic_stiffness
 
@@ -139,12 +139,12 @@ class NodalVolumeAssembler(Assembler):
         return (1.0 - self.beta) * pbar + self.beta * self.lam * theta
 
     # ------------------------------------------------------------------ global quantities
-    def _compiled(self) -> NodalVolumeKernels | None:
+    def _compiled(self) -> PressureKernels | None:
         # looked up per call (cheap), so NEEDLEPLAN_NUMBA=0 and pickling behave as for Assembler
-        return nodal_volume_kernels_for(self)
+        return pressure_kernels_for(self)
 
     def _compiled_terms(
-        self, kern: NodalVolumeKernels, u: Array, want_tangent: bool
+        self, kern: PressureKernels, u: Array, want_tangent: bool
     ) -> tuple[Array, Array | None, Array]:
         theta = kern.theta(u)
         pbar = self._element_pressure(self._average(theta), theta)
@@ -213,13 +213,12 @@ class NodalVolumeAssembler(Assembler):
         weights = (1.0 - self.beta) * self.group_lam / self.group_volume
         has_parts = self.beta < 1.0 and bool(np.all(weights > 0))
         if has_parts and not summed:
-            local = local.tocsr()
             return force, attach_parts(local, CondensedParts(local, B, weights), summed=False)
         coupling = (B.T @ (sp.diags(weights) @ B)).tocsr()
         K = (local + coupling).tocsr()
         if has_parts:
             # the one-ring parts, for solvers that factor the mixed form (fem.condensed)
-            attach_parts(K, CondensedParts(local.tocsr(), B, weights))
+            attach_parts(K, CondensedParts(local, B, weights))
         return force, K
 
     def strain_energy(self, u: Array) -> float:
