@@ -7,8 +7,9 @@ import pytest
 
 from needleplan.mesh.tetmesh import TetMesh, signed_volumes
 
-#: Overrides of a fast embedded-needle scenario (coarse mesh, plain tets, 2 mm steps).
+#: Overrides of a fast embedded-needle scenario (coarse uniform mesh, plain tets, 2 mm steps).
 FAST_EMBEDDED = [
+    "mesh.preset=uniform",
     "mesh.element_size_mm=15",
     "needle.depth_mm=40",
     "simulation.step_mm=2",

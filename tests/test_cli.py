@@ -125,17 +125,30 @@ def test_schema_and_validate(tmp_path):
 
 
 def test_mesh_command_writes_a_readable_mesh(tmp_path):
-    res = runner.invoke(app, ["mesh", str(tmp_path / "m.vtu")])
+    res = runner.invoke(app, ["mesh", str(tmp_path / "m.vtu"), "--set", "mesh.preset=paper"])
     assert res.exit_code == 0, res.output
     from needleplan.mesh.io import read_mesh
+    from needleplan.scenario import Scenario
 
     m = read_mesh(tmp_path / "m.vtu")
-    # the default 13 mm phantom: 7 x 5 x 5 BCC cells = corners + centres + face centres
+    # the paper's 13 mm phantom: 7 x 5 x 5 BCC cells = corners + centres + face centres
     cells = (7, 5, 5)
     corners = (cells[0] + 1) * (cells[1] + 1) * (cells[2] + 1)
     faces = cells[0] * cells[1] + cells[1] * cells[2] + cells[0] * cells[2]
     assert m.n_nodes == corners + cells[0] * cells[1] * cells[2] + 2 * faces
     assert set(np.unique(m.regions)) == {0, 1}
+    # the default scenario's mesh is the band mesh around its targets: 5 mm cells near the
+    # needle line (x = 45, z = 30 mm), 13 mm far from it
+    res = runner.invoke(app, ["mesh", str(tmp_path / "d.vtu")])
+    assert res.exit_code == 0, res.output
+    d = read_mesh(tmp_path / "d.vtu")
+    assert d.n_nodes == Scenario.default().load_mesh().n_nodes > 3 * m.n_nodes
+    edges = d.nodes[d.tets[:, 1]] - d.nodes[d.tets[:, 0]]
+    mid = 0.5 * (d.nodes[d.tets[:, 1]] + d.nodes[d.tets[:, 0]])
+    near = np.hypot(mid[:, 0] - 45.0, mid[:, 2] - 30.0) < 5.0
+    far = np.hypot(mid[:, 0] - 45.0, mid[:, 2] - 30.0) > 30.0
+    length = np.linalg.norm(edges, axis=1)
+    assert length[near].max() < 0.6 * length[far].max()
 
 
 def test_simulate_a_mesh_read_from_a_file(tmp_path):

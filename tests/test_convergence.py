@@ -53,6 +53,8 @@ def test_convergence_cli_writes_study(tmp_path):
             "1",
             "--quiet",
             "--set",
+            "mesh.preset=uniform",
+            "--set",
             "mesh.element_size_mm=22",
             "--set",
             "simulation.step_mm=6",
@@ -88,6 +90,7 @@ def test_a_plan_whose_depth_update_leaves_the_block_stops_inside_it():
     raw = apply_overrides(
         default_raw(),
         [
+            "mesh.preset=uniform",
             "mesh.element_size_mm=22",
             "simulation.step_mm=6",
             'material.element="linear_tet"',

@@ -56,6 +56,7 @@ def test_plan_validation_names_the_field(tmp_path):
             "needles.0.hole_mm=[40, 30]",
             "needles.1.seed_depths_mm=[30, 40]",
             "needles.2.seed_depths_mm=[30,40]",
+            "scenario.mesh.preset=uniform",
             "scenario.mesh.element_size_mm=18",
         ],
     )
@@ -276,7 +277,8 @@ def test_yaml_plan_with_scenario_file_and_explicit_seed_points(tmp_path, small_p
     import yaml
 
     (tmp_path / "tissue.toml").write_text(
-        '[mesh]\nkind = "phantom"\nelement_size_mm = 18\n[simulation]\nstep_mm = 10\n'
+        '[mesh]\nkind = "phantom"\npreset = "uniform"\nelement_size_mm = 18\n'
+        "[simulation]\nstep_mm = 10\n"
     )
     seeds = small_plan.planned_seeds(1).tolist()
     (tmp_path / "plan.yaml").write_text(
@@ -329,7 +331,7 @@ def test_compensating_needle_stops_inside_the_tissue():
     from needleplan.needle.pose import NeedlePose
     from needleplan.scenario import load_scenario
 
-    problem = load_scenario(None, ["mesh.element_size_mm=18"]).build()
+    problem = load_scenario(None, ["mesh.preset=uniform", "mesh.element_size_mm=18"]).build()
     deep = NeedlePose(np.array([45.0, 70.0, 30.0]), np.array([0.0, -1.0, 0.0]), 100.0)
     assert within_tissue(problem, deep).depth_mm == pytest.approx(70.0 - EXIT_MARGIN_MM)
     inside = NeedlePose(np.array([45.0, 70.0, 30.0]), np.array([0.0, -1.0, 0.0]), 40.0)

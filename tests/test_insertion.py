@@ -9,7 +9,7 @@ from needleplan.mesh.tetmesh import TetMesh, signed_volumes
 from needleplan.needle import NeedlePose, NodeState, StickSlipLaw
 from needleplan.scenario import Scenario
 
-PAPER = ['material.element="linear_tet"', 'interaction.model="nodal"', "mesh.element_size_mm=13"]
+PAPER = ['material.element="linear_tet"', 'interaction.model="nodal"', "mesh.preset=paper"]
 
 
 @pytest.fixture(scope="module")

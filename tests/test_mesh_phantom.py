@@ -194,12 +194,21 @@ def test_closed_form_counts_equal_the_built_mesh(band, refinement):
     from needleplan.mesh.phantom import box_with_ellipsoid
 
     size, centre, semi = [90.0, 70.0, 60.0], [45.0, 25.0, 30.0], [25.0, 22.0, 20.0]
-    kw = {} if band is None else dict(
-        band_centre_xz_mm=band[:2], band_half_width_mm=band[2], band_element_size_mm=band[3]
+    kw = (
+        {}
+        if band is None
+        else dict(
+            band_centre_xz_mm=band[:2], band_half_width_mm=band[2], band_element_size_mm=band[3]
+        )
     )
     mesh = box_with_ellipsoid(
-        size, centre, semi, element_size_mm=13.0, refinement=refinement,
-        axial_element_size_mm=6.0, **kw,
+        size,
+        centre,
+        semi,
+        element_size_mm=13.0,
+        refinement=refinement,
+        axial_element_size_mm=6.0,
+        **kw,
     )
     n, m = workload.phantom_counts(
         size, 13.0, refinement=refinement, band=band, axial_element_size_mm=6.0
@@ -235,19 +244,35 @@ def test_with_targets_moves_a_following_band():
 
 
 def test_band_preset_is_the_band_mesh_and_composes_with_refinement():
-    from needleplan.scenario import load_scenario
+    from needleplan.scenario import PhantomMesh, load_scenario
 
-    band = ["mesh.band={half_width_mm=10,element_size_mm=5}", "mesh.axial_element_size_mm=6.5"]
-    preset = load_scenario(None, ["mesh.preset=band", "mesh.element_size_mm=8"]).mesh
-    explicit = load_scenario(None, band).mesh
-    assert preset.element_size_mm == 13.0 and preset.band == explicit.band
+    explicit = [
+        "mesh.preset=uniform",  # no preset fields: exactly these
+        "mesh.element_size_mm=13",
+        "mesh.band={half_width_mm=10,element_size_mm=5}",
+        "mesh.axial_element_size_mm=6.5",
+    ]
+    # a preset override resets what came before it: the 8 mm is gone
+    preset = load_scenario(None, ["mesh.element_size_mm=8", "mesh.preset=band"]).mesh
+    ref = load_scenario(None, explicit).mesh
+    assert preset.element_size_mm == 13.0 and preset.band == ref.band
+    assert preset.axial_element_size_mm == 6.5 and ref.preset == "uniform"
     targets = load_scenario(None, []).targets.points_mm
-    a, b = preset.load(targets_mm=targets), explicit.load(targets_mm=targets)
+    a, b = preset.load(targets_mm=targets), ref.load(targets_mm=targets)
     assert a.n_nodes == b.n_nodes and np.array_equal(a.tets, b.tets)
-    coarse = load_scenario(None, []).mesh.load(targets_mm=targets)
-    assert a.n_nodes > 3 * coarse.n_nodes  # the band is there
-    # the preset leaves the refinement alone: preset + refinement 1.5 = the refined band mesh
+    # the default scenario, and a phantom with no preset field, are the band mesh
+    assert load_scenario(None, []).mesh == preset == PhantomMesh()
+    coarse = load_scenario(None, ["mesh.preset=paper"]).mesh.load(targets_mm=targets)
+    assert a.n_nodes > 3 * coarse.n_nodes == 3 * 653  # the band is there
+    # overrides after the preset change it; the preset leaves the refinement alone
     fine = load_scenario(None, ["mesh.preset=band", "mesh.refinement=1.5"]).mesh
-    ref = load_scenario(None, [*band, "mesh.refinement=1.5"]).mesh
     assert fine.refinement == 1.5
-    assert fine.load(targets_mm=targets).n_nodes == ref.load(targets_mm=targets).n_nodes
+    ref_fine = load_scenario(None, [*explicit, "mesh.refinement=1.5"]).mesh
+    assert fine.load(targets_mm=targets).n_nodes == ref_fine.load(targets_mm=targets).n_nodes
+    assert load_scenario(None, ["mesh.element_size_mm=8"]).mesh.band == ref.band
+    # in a file, fields given beside the preset win over the preset's
+    assert PhantomMesh.model_validate({"preset": "band", "element_size_mm": 9}).element_size_mm == 9
+    paper = PhantomMesh.model_validate({"preset": "paper"})
+    assert paper.band is None and paper.element_size_mm == 13.0 and paper.refinement == 1.0
+    # preset = null: the fields alone (no band)
+    assert PhantomMesh.model_validate({"preset": None}).band is None

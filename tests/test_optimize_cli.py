@@ -10,7 +10,8 @@ from needleplan.cli import app
 from needleplan.needle.pose import NeedlePose, direction_from_angles
 
 runner = CliRunner()
-TINY = ["--set", "mesh.element_size_mm=22", "--set", "simulation.step_mm=2"]
+TINY = ["--set", "mesh.preset=uniform", "--set", "mesh.element_size_mm=22"]
+TINY += ["--set", "simulation.step_mm=2"]
 
 
 def test_plan_json_reports_residual_step_and_robustness(tmp_path):

@@ -177,7 +177,8 @@ def test_sigterm_mid_write_leaves_the_previous_output(tmp_path):
     before = tree(out)
     cmd = [sys.executable, "-m", "needleplan", "simulate", "--out", str(out), "--quiet"]
     cmd += ["--set", "needle.depth_mm=40", "--set", "simulation.step_mm=0.25"]
-    cmd += ["--set", "mesh.element_size_mm=18", "--set", 'material.element="linear_tet"']
+    cmd += ["--set", "mesh.preset=uniform", "--set", "mesh.element_size_mm=18"]
+    cmd += ["--set", 'material.element="linear_tet"']
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
     seen = False

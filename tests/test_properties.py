@@ -26,6 +26,7 @@ FAST = settings(
 )
 
 FIELDS = [
+    "mesh.preset",
     "mesh.element_size_mm",
     "mesh.size_mm",
     "mesh.prostate_semi_axes_mm",
@@ -75,6 +76,7 @@ VALUES = st.one_of(
 
 # plausible values, so that some combinations validate and build
 GOOD = {
+    "mesh.preset": ["'band'", "'paper'", "'uniform'"],
     "mesh.element_size_mm": ["13.0", "20", "30.0", "5.5"],
     "mesh.size_mm": ["[90.0, 70.0, 60.0]", "[60, 80, 50]", "[20.0, 20.0, 20.0]"],
     "mesh.prostate_semi_axes_mm": ["[10.0, 10.0, 10.0]", "[30, 40, 30]"],
@@ -103,7 +105,7 @@ GOOD_VALUE = st.sampled_from(sorted(GOOD)).flatmap(
 @FAST
 @given(st.one_of(st.lists(FIELD_VALUE, min_size=1, max_size=3), st.lists(GOOD_VALUE, max_size=4)))
 def test_any_field_values_validate_or_fail_with_a_needleplan_error(pairs):
-    overrides = [f"{k}={v}" for k, v in pairs]
+    overrides = ["mesh.preset=uniform", *(f"{k}={v}" for k, v in pairs)]
     try:
         sc = load_scenario(None, overrides)
         sc.check_work()
@@ -142,7 +144,7 @@ def _toml(v):
 @settings(max_examples=15, deadline=None, derandomize=True)
 @given(PLAUSIBLE)
 def test_plausible_scenarios_run_or_fail_with_a_documented_error(fields):
-    overrides = [f"{k}={_toml(v)}" for k, v in fields.items()]
+    overrides = ["mesh.preset=uniform", *(f"{k}={_toml(v)}" for k, v in fields.items())]
     overrides += ["output.time_series=false"]
     try:
         result, problem = npl.simulate(load_scenario(None, overrides))

@@ -38,6 +38,8 @@ def reduced(tmp_path_factory):
             "--workers",
             "2",
             "--set",
+            "mesh.preset=uniform",
+            "--set",
             "mesh.element_size_mm=18",
             "--set",
             "simulation.step_mm=2",
@@ -133,6 +135,7 @@ def _tiny(element_size_mm):
     return load_scenario(
         None,
         [
+            "mesh.preset=uniform",
             f"mesh.element_size_mm={element_size_mm}",
             "simulation.step_mm=2",
             "optimizer.adaptive_damping=true",
@@ -152,7 +155,7 @@ def test_paper_preset_is_the_13_mm_phantom_whatever_the_element_size():
     sc = load_scenario(None, ["mesh.element_size_mm=8", "mesh.preset=paper"])
     assert sc.mesh.element_size_mm == 13.0 and sc.mesh.preset == "paper"
     mesh = sc.mesh.load()
-    ref = load_scenario(None, ["mesh.element_size_mm=13"]).mesh.load()
+    ref = load_scenario(None, ["mesh.preset=uniform", "mesh.element_size_mm=13"]).mesh.load()
     assert mesh.n_nodes == ref.n_nodes == 653 and mesh.n_elements == 2480
     # with the bottom face held, 570 free nodes: the paper's node count
     fixed, _ = sc.supports.build(mesh)
@@ -237,12 +240,39 @@ def test_reproduce_runs_a_second_resolution_that_simulates_the_same_only_once():
     assert text.count("### Table II") == 1
 
 
-def test_undamped_default_runs_the_paper_rule_once(tmp_path):
-    """Without damping (the default) the scenario's method is the paper's rule: no duplicate."""
-    from needleplan.experiments.reproduce import build_tasks
+def test_paper_rule_runs_separately_unless_the_scenario_is_the_paper_rule(tmp_path):
+    """The default's tighter stop is not the paper's: the paper's rule is its own task, with
+    the paper's 1 % stop; a scenario that is the paper's rule runs it once."""
+    from needleplan.experiments.paper import Task, run_task
+    from needleplan.experiments.reproduce import build_tasks, follows_paper_rule
+    from needleplan.planning.linefit import PAPER_STOP_RULE
     from needleplan.scenario import load_scenario
 
-    sc = load_scenario(None, ["mesh.element_size_mm=25"])
-    assert sc.optimizer.adaptive_damping is False
+    sc = load_scenario(None, ["mesh.preset=uniform", "mesh.element_size_mm=25"])
+    assert sc.optimizer.adaptive_damping is False and not follows_paper_rule(sc)
     tasks = build_tasks(sc, [5, 9], [], False, 8)
+    assert sorted((t.set_id, t.method) for t in tasks) == [
+        (5, "linefit"),
+        (5, "paper-rule"),
+        (9, "linefit"),
+        (9, "paper-rule"),
+    ]
+    rule = [
+        f"optimizer.{k}={v}"
+        for k, v in zip(
+            ("tolerance_rel", "min_step_mm", "min_step_deg"), PAPER_STOP_RULE, strict=True
+        )
+    ]
+    paper = load_scenario(None, ["mesh.preset=uniform", "mesh.element_size_mm=25", *rule])
+    assert follows_paper_rule(paper)
+    tasks = build_tasks(paper, [5, 9], [], False, 8)
     assert sorted((t.set_id, t.method) for t in tasks) == [(5, "linefit"), (9, "linefit")]
+    # the paper-rule task stops by the paper's rule whatever the scenario's: on a coarse mesh
+    # with 5 mm steps it takes no more simulations than the tight scenario's own method
+    coarse = ["mesh.preset=uniform", "mesh.element_size_mm=25", "simulation.step_mm=5"]
+    raw = load_scenario(None, coarse).model_dump(mode="json")
+    tight = run_task(Task(5, "linefit", raw))
+    loose = run_task(Task(5, "paper-rule", raw))
+    same = run_task(Task(5, "linefit", load_scenario(None, [*coarse, *rule]).model_dump()))
+    assert loose["n_simulations"] == same["n_simulations"] <= tight["n_simulations"]
+    assert loose["last_error_mm"] == pytest.approx(same["last_error_mm"], abs=1e-9)

@@ -58,6 +58,21 @@ def test_phantom_counts_match_the_generator():
         assert phantom_counts([90.0, 70.0, 60.0], h) == (m.n_nodes, m.n_elements)
     m = box_with_ellipsoid([40.0, 30.0, 20.0], [20.0, 15.0, 10.0], [8.0, 6.0, 5.0], 7.0)
     assert phantom_counts([40.0, 30.0, 20.0], 7.0) == (m.n_nodes, m.n_elements)
+    # band meshes (the default's), also with a far size finer than the band's 5 mm: the band
+    # and the axial size never coarsen the mesh
+    band = {"band_centre_xz_mm": (45.0, 30.0), "band_half_width_mm": 10.0}
+    for h, r in ((13.0, 1.0), (13.0, 1.5), (4.0, 1.0), (2.5, 1.0)):
+        m = box_with_ellipsoid(
+            element_size_mm=h, refinement=r, band_element_size_mm=5.0, axial_element_size_mm=6.5,
+            **band,
+        )
+        counted = phantom_counts(
+            [90.0, 70.0, 60.0], h, refinement=r, band=(45.0, 30.0, 10.0, 5.0),
+            axial_element_size_mm=6.5,
+        )
+        assert counted == (m.n_nodes, m.n_elements)
+        if h < 5.0:
+            assert m.n_nodes >= 0.5 * box_with_ellipsoid(element_size_mm=h).n_nodes
     # tiny sizes give huge or infinite counts, never an overflow
     n, e = phantom_counts([90.0, 70.0, 60.0], 1e-300)
     assert n > 1e15 and e > 1e15
@@ -84,18 +99,20 @@ def test_step_count_matches_the_schedule():
     ],
 )
 def test_work_bounds_refuse_in_well_under_a_second(tmp_path, override, words):
-    _, elapsed = refused(tmp_path, ["simulate", "--set", override], *words)
+    uniform = "mesh.preset=uniform"  # the counts quoted are those of the uniform phantom
+    _, elapsed = refused(tmp_path, ["simulate", "--set", uniform, "--set", override], *words)
     assert elapsed < 0.5
     sc = tmp_path / "s.toml"
     key, value = override.split("=")
     section, field = key.split(".")
-    sc.write_text(f"[{section}]\n{field} = {value}\n")
+    preset = 'preset = "uniform"\n' if section == "mesh" else ""
+    sc.write_text(f"[{section}]\n{preset}{field} = {value}\n")
     t0 = time.perf_counter()
     res = runner.invoke(app, ["validate", str(sc)])  # validate refuses them too
     assert time.perf_counter() - t0 < 0.5
     assert res.exit_code == 2 and words[-1] in res.output
     with pytest.raises(WorkLimitError) as info:
-        load_scenario(None, [override]).build()
+        load_scenario(None, [uniform, override]).build()
     assert info.value.limit in words[-1]
 
 
@@ -108,7 +125,7 @@ def test_limits_can_be_raised_and_lowered():
     with pytest.raises(WorkLimitError, match="max_memory_GB = 0.01"):
         small.check_work()
     raised = ["limits.max_nodes=30000000", "limits.max_elements=200000000"]
-    many = load_scenario(None, ["mesh.element_size_mm=0.34", *raised])
+    many = load_scenario(None, ["mesh.preset=uniform", "mesh.element_size_mm=0.34", *raised])
     with pytest.raises(WorkLimitError, match="max_memory_GB"):  # next cap: the memory
         many.check_work()
 

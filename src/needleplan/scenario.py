@@ -78,13 +78,19 @@ class BandConfig(_Model):
         return float(c[0]), float(c[1]), self.half_width_mm + 0.5 * float((hi - lo).max())
 
 
-#: Named resolutions of the phantom: the fields a ``mesh.preset`` sets (over any given value).
+#: Named resolutions of the phantom: the fields a ``mesh.preset`` fills in. In a file, fields
+#: given beside the preset win; a ``--set mesh.preset=...`` override first clears the resolution
+#: fields set before it (so it gives exactly the preset), and overrides after it win.
 #: "paper": the paper's resolution (Table I: 570 nodes, 2801 tets), reconstructed as the 13 mm
 #: BCC phantom (653 nodes, 2480 tets; 570 nodes free with the bottom face held), uniform.
 #: "band": 13 mm far away, 5 mm cells in a band 10 mm either side of the needle paths to the
 #: targets and 6.5 mm along the needle (about 2600 nodes for set 5), the resolution at which the
 #: answers converge within 1-2 % (docs/convergence.md); ``mesh.refinement`` still applies.
+#: "uniform": no band, no axial size: one element size everywhere (``element_size_mm``).
+#: Without a ``preset`` field the phantom is "band" (the default scenario's); ``preset = null``
+#: in JSON or YAML means no preset: the fields alone (their defaults: uniform 13 mm).
 MESH_PRESETS: dict[str, dict[str, Any]] = {
+    "uniform": {"band": None, "axial_element_size_mm": None},
     "paper": {
         "element_size_mm": 13.0,
         "refinement": 1.0,
@@ -104,8 +110,10 @@ class PhantomMesh(_Model):
 
     ``refinement`` divides every element size (the coarse one, the band's and the axial one),
     so ``--set mesh.refinement=2`` re-runs any scenario on a mesh with half the element size.
-    ``preset`` names a resolution (:data:`MESH_PRESETS`); its values replace the resolution
-    fields, so ``--set mesh.preset=paper`` gives the paper's resolution whatever the default.
+    ``preset`` names a resolution (:data:`MESH_PRESETS`) that fills in the resolution fields not
+    given; ``--set mesh.preset=paper`` gives the paper's resolution whatever the scenario file
+    says (:func:`apply_overrides`), and ``--set mesh.preset=paper --set mesh.refinement=2`` the
+    paper's mesh twice as fine. Without ``preset`` the phantom is ``"band"``.
     """
 
     kind: Literal["phantom"] = "phantom"
@@ -117,13 +125,15 @@ class PhantomMesh(_Model):
     band: BandConfig | None = None
     refinement: Annotated[float, Field(gt=0, le=16, allow_inf_nan=False)] = 1.0
     snap_interface: bool = True
-    preset: Literal["paper", "band"] | None = None
+    preset: Literal["band", "paper", "uniform"] | None = "band"
 
     @model_validator(mode="before")
     @classmethod
     def _apply_preset(cls, data: Any) -> Any:
-        if isinstance(data, dict) and data.get("preset") in MESH_PRESETS:
-            data = {**data, **MESH_PRESETS[data["preset"]]}
+        if isinstance(data, dict):
+            name = data.get("preset", "band")
+            if isinstance(name, str) and name in MESH_PRESETS:
+                data = {**MESH_PRESETS[name], **data}
         return data
 
     @field_validator("size_mm", "prostate_semi_axes_mm")
@@ -444,12 +454,18 @@ class TargetsConfig(_Model):
 
 
 class OptimizerConfig(_Model):
-    """The paper's iterative line-fit optimizer (section IV)."""
+    """The paper's iterative line-fit optimizer (section IV).
 
-    tolerance_rel: Annotated[float, Field(gt=0, lt=1)] = 0.01
-    max_iterations: Annotated[int, Field(ge=1, le=100)] = 10
-    min_step_mm: NonNegFloat = 0.1
-    min_step_deg: NonNegFloat = 0.1
+    The stop rule is tighter than the paper's 1 % ([choice], docs/convergence.md section 6):
+    0.1 % with floors of 0.01 mm and 0.01 degree, so a plan's own residual error (0.2-0.4 mm)
+    does not eat the 0.75 mm budget of a plan moved to a finer mesh. The paper's rule
+    (1 %, 0.1 mm, 0.1 degree) is :data:`needleplan.planning.linefit.PAPER_STOP_RULE`.
+    """
+
+    tolerance_rel: Annotated[float, Field(gt=0, lt=1)] = 0.001
+    max_iterations: Annotated[int, Field(ge=1, le=100)] = 20
+    min_step_mm: NonNegFloat = 0.01
+    min_step_deg: NonNegFloat = 0.01
     front_y_mm: float | None = None  # insertion surface y = front_y_mm (default: the mesh's max y)
     adaptive_damping: bool = False  # halve the step when it reverses (beyond the paper)
 
@@ -669,8 +685,16 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return path, parsed
 
 
+#: The phantom's resolution fields: what a ``mesh.preset`` override resets.
+RESOLUTION_FIELDS = ("element_size_mm", "refinement", "band", "axial_element_size_mm")
+
+
 def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
-    """Apply ``dotted.field=value`` overrides to a raw scenario dictionary (copy)."""
+    """Apply ``dotted.field=value`` overrides to a raw scenario dictionary (copy), in order.
+
+    ``mesh.preset=NAME`` first removes the resolution fields (:data:`RESOLUTION_FIELDS`) set so
+    far, so the preset's resolution is exactly what follows; later overrides change it.
+    """
     out = json.loads(json.dumps(raw))
     for text in overrides:
         path, value = parse_override(text)
@@ -682,8 +706,16 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]
             if not isinstance(nxt, dict):
                 raise OverrideError(f"{text!r}: {part!r} is not a table")
             node = nxt
+        reset_resolution(node, path)
         node[path[-1]] = value
     return out
+
+
+def reset_resolution(table: dict[str, Any], path: list[str]) -> None:
+    """Before ``path = value`` is set in ``table``: a ``...mesh.preset`` clears the resolution."""
+    if path[-2:] == ["mesh", "preset"]:
+        for key in RESOLUTION_FIELDS:
+            table.pop(key, None)
 
 
 def _yaml_loader():

@@ -136,12 +136,14 @@ def phantom_counts(
     absurd sizes give huge numbers (or inf) instead of overflowing.
     """
     h = float(element_size_mm) / refinement
-    h_axial = float(axial_element_size_mm or element_size_mm) / refinement
+    h_axial = min(float(axial_element_size_mm or element_size_mm), float(element_size_mm))
+    h_axial /= refinement
     if band is None:
         bx = bz = None
     else:  # (x_c, z_c, half width, band element size): graded axes in x and z
         xc, zc, w, hb = band
-        bx, bz = (xc - w, xc + w, hb / refinement), (zc - w, zc + w, hb / refinement)
+        hb = min(hb, float(element_size_mm)) / refinement  # as the phantom: never coarser
+        bx, bz = (xc - w, xc + w, hb), (zc - w, zc + w, hb)
     nx = _graded_cells(float(size_mm[0]), h, bx)
     ny = _cells(float(size_mm[1]), h_axial)
     nz = _graded_cells(float(size_mm[2]), h, bz)

@@ -5,7 +5,8 @@ generic runner (:mod:`needleplan.batch`, Dask) with one BLAS thread per worker. 
 
 - ``linefit``: the paper's optimizer on the neo-Hookean tissue (Tables II and III), with our
   adaptive damping when the scenario asks for it (the default);
-- ``paper-rule``: the same with the paper's exact, undamped update;
+- ``paper-rule``: the same with the paper's exact, undamped update and its 1 % stop rule
+  (:data:`~needleplan.planning.linefit.PAPER_STOP_RULE`; ``linefit`` uses the scenario's);
 - ``linear``: the same optimizer on the linear-elastic tissue model, whose plan is then
   evaluated in the neo-Hookean tissue (the paper's argument for the non-linear model);
 - ``nelder-mead``: scipy's derivative-free Nelder-Mead on the same five parameters and the same
@@ -26,6 +27,7 @@ from needleplan.insertion import InsertionError, simulate_insertion
 from needleplan.needle.pose import NeedlePose
 from needleplan.needle.validity import check_needle_path, depth_inside
 from needleplan.planning.linefit import (
+    PAPER_STOP_RULE,
     FrontPlane,
     PlanIteration,
     initial_pose,
@@ -133,14 +135,19 @@ def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None)
                 done.append(it)
                 say(iteration=len(done), error_mm=it.error_mm)
 
+            stop = (
+                PAPER_STOP_RULE
+                if task.method == "paper-rule"
+                else (opt.tolerance_rel, opt.min_step_mm, opt.min_step_deg)
+            )
             res = optimize_insertion(
                 simulate,
                 targets,
                 plane,
-                tolerance_rel=opt.tolerance_rel,
+                tolerance_rel=stop[0],
                 max_iterations=opt.max_iterations,
-                min_step_mm=opt.min_step_mm,
-                min_step_deg=opt.min_step_deg,
+                min_step_mm=stop[1],
+                min_step_deg=stop[2],
                 callback=on_iteration,
                 damping=opt.adaptive_damping and task.method != "paper-rule",
                 depth_limit=lambda pose: depth_inside(mesh, pose),

@@ -42,6 +42,7 @@ from needleplan.experiments.paper import (
     set_targets,
     target_sets,
 )
+from needleplan.planning.linefit import PAPER_STOP_RULE
 from needleplan.scenario import Scenario
 
 Progress = Callable[[dict[str, Any]], None]
@@ -81,11 +82,18 @@ def build_tasks(
     raw = scenario.model_dump(mode="json")
     tasks = [Task(s, "nelder-mead", raw, max_evaluations) for s in baseline_sets]
     tasks += [Task(s, "linefit", raw, robustness=robustness) for s in sets]
-    if scenario.optimizer.adaptive_damping:
+    if not follows_paper_rule(scenario):
         tasks += [Task(s, "paper-rule", raw) for s in sets]
     if compare_linear:
         tasks += [Task(s, "linear", raw) for s in sets]
     return tasks
+
+
+def follows_paper_rule(scenario: Scenario) -> bool:
+    """Whether the scenario's optimizer is the paper's: undamped, with the paper's stop rule."""
+    opt = scenario.optimizer
+    stop = (opt.tolerance_rel, opt.min_step_mm, opt.min_step_deg)
+    return not opt.adaptive_damping and stop == PAPER_STOP_RULE
 
 
 def _resolution_key(scenario: Scenario) -> dict[str, Any]:
@@ -274,10 +282,11 @@ def _table2_block(sets: list[dict[str, Any]], paper_rule: list[dict[str, Any]]) 
     if paper_rule:
         lines += [
             "",
-            "Our optimizer (adaptive damping, beyond the paper): converged only when the "
-            "undamped residual passes the stop rule (residual/tol <= 1); 'stalled' when only "
-            "the damped step does (step/tol <= 1). Both ratios are those of the plan's "
-            "iteration.",
+            "Our optimizer (the scenario's stop rule, by default 0.1 % with 0.01 mm / 0.01 deg "
+            "floors, tighter than the paper's 1 %; adaptive damping if the scenario asks): "
+            "converged only when the undamped residual passes the stop rule (residual/tol <= "
+            "1); 'stalled' when only the damped step does (step/tol <= 1). Both ratios are "
+            "those of the plan's iteration.",
             "",
             "| Set | simulations | stop | last iteration error mm | plan error mm "
             "| residual/tol | step/tol |",

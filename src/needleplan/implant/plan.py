@@ -43,6 +43,7 @@ from needleplan.scenario import (
     default_raw,
     parse_override,
     read_raw,
+    reset_resolution,
 )
 
 Vec2 = Annotated[list[FiniteFloat], Field(min_length=2, max_length=2)]
@@ -257,6 +258,8 @@ def apply_plan_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str,
             else:
                 raise PlanError(f"--set {text!r}: {path[depth - 1]!r} is not a table")
             if last:
+                if isinstance(node, dict):
+                    reset_resolution(node, path)
                 node[key] = value
             else:
                 node = node[key]

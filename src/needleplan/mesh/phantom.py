@@ -351,9 +351,9 @@ def box_with_ellipsoid(
     band_half_width_mm : float
         Half width of the band in x and z, mm (not refined).
     band_element_size_mm : float, optional
-        Cell size in the band, mm (default: ``element_size_mm``).
+        Cell size in the band, mm (default and at most: ``element_size_mm``).
     axial_element_size_mm : float, optional
-        Cell size along y, mm (default: ``element_size_mm``; uniform).
+        Cell size along y, mm (default and at most: ``element_size_mm``; uniform).
     snap_interface : bool
         Snap lattice nodes within :data:`SNAP_FRACTION` of the smallest cell size of the
         ellipsoid radially onto it, where every incident element keeps a positive volume and a
@@ -395,8 +395,9 @@ def box_with_ellipsoid(
     ):
         if value is not None and not (np.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be a positive length in mm, got {value!r}")
-    h_band = (band_element_size_mm or h) / r
-    h_axial = (axial_element_size_mm or h) / r
+    # the band and the axial size only ever refine: never coarser than element_size_mm
+    h_band = min(band_element_size_mm or h, h) / r
+    h_axial = min(axial_element_size_mm or h, h) / r
     h = h / r
     if band_centre_xz_mm is None:
         band_x = band_z = None

@@ -18,8 +18,10 @@ It needs only a function ``simulate(pose) -> displaced targets (k, 3)``: any tis
    point; the better of the two poses is then the plan).
 
 Stop rule ([choice], documented in docs/physics.md): every component changes by less than
-``tolerance_rel`` (1 %) of a scale, or by less than an absolute floor (0.1 mm for lengths, 0.1
-degree for angles), whichever is larger. The scale of the lengths (x_s, z_s, depth) is the
+``tolerance_rel`` of a scale, or by less than an absolute floor (``min_step_mm`` for lengths,
+``min_step_deg`` for angles), whichever is larger: 1 %, 0.1 mm, 0.1 degree here by default (the
+paper's rule, :data:`PAPER_STOP_RULE`), 0.1 %, 0.01 mm, 0.01 degree in the default scenario.
+The scale of the lengths (x_s, z_s, depth) is the
 depth, so the rule does not depend on where the coordinate origin is; that of each angle is its
 own magnitude. A single norm over mixed mm and degrees would be dominated by depth and x_s and
 stop too early. The paper's relative norm change is reported too.
@@ -54,6 +56,11 @@ Array = NDArray[np.float64]
 log = logging.getLogger(__name__)
 
 PARAMETER_NAMES = ("x_s_mm", "z_s_mm", "yaw_deg", "pitch_deg", "depth_mm")
+
+#: The paper's stop rule as we read it: (tolerance_rel, min_step_mm, min_step_deg) = 1 % with
+#: floors of 0.1 mm and 0.1 degree (the floors are ours: a relative change of a zero angle is
+#: undefined). The functions here default to it; the scenario's default is tighter.
+PAPER_STOP_RULE = (0.01, 0.1, 0.1)
 
 
 @dataclass(frozen=True, eq=False)
