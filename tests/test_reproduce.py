@@ -193,7 +193,7 @@ def test_reproduce_tabulates_table_ii_at_two_resolutions():
         baseline_sets=[],
         compare_linear=False,
         robustness=True,
-        workers=1,
+        workers=2,  # the same set and method at two resolutions: distinct task keys
     )
     for s in (data["sets"][0], data["paper_resolution"]["sets"][0]):
         rob = s["robustness"]

@@ -120,12 +120,16 @@ def second_resolution_tasks(
 
 
 def run_tasks(
-    tasks: Sequence[Task], workers: int | None = None, progress: Progress | None = None
+    tasks: Sequence[Task],
+    workers: int | None = None,
+    progress: Progress | None = None,
+    keys: Sequence[str] | None = None,
 ) -> list[dict[str, Any]]:
     """Run tasks on the generic runner (Dask, one BLAS thread each; ``workers=1``: serially).
 
-    ``progress`` gets ``{"done": k, "total": n, "task": key}`` after every task, and serially
-    also the optimizer's messages (``iteration`` or ``evaluation``).
+    ``keys`` name the tasks (unique; default ``set5-linefit`` and so on); ``progress`` gets
+    ``{"done": k, "total": n, "task": key}`` after every task, and serially also the
+    optimizer's messages (``iteration`` or ``evaluation``).
     """
     from needleplan.batch import Task as RunnerTask
     from needleplan.batch import run_tasks as run_generic
@@ -133,7 +137,8 @@ def run_tasks(
     n = max(1, min(workers or default_workers(), len(tasks)))
     if n == 1:
         return [run_task(t, report=progress) for t in tasks]
-    jobs = [RunnerTask(f"set{t.set_id}-{t.method}", _run_task_data, asdict(t)) for t in tasks]
+    keys = keys or [f"set{t.set_id}-{t.method}" for t in tasks]
+    jobs = [RunnerTask(k, _run_task_data, asdict(t)) for k, t in zip(keys, tasks, strict=True)]
 
     def on_task(done: int, total: int, key: str | None) -> None:
         if progress is not None and key is not None:
@@ -202,7 +207,9 @@ def run_reproduction(
     t0 = time.perf_counter()
     tasks = build_tasks(sc, sets, baseline_sets, compare_linear, max_evaluations, robustness)
     second = second_resolution_tasks(sc, paper_scenario, sets, robustness)
-    results = run_tasks(tasks + second, workers, progress)
+    keys = [f"set{t.set_id}-{t.method}" for t in tasks]
+    keys += [f"paper-resolution-set{t.set_id}-{t.method}" for t in second]
+    results = run_tasks(tasks + second, workers, progress, keys)
     main = _table2_entries(results[: len(tasks)])
     paper_resolution: dict[str, Any] | None = None
     if paper_scenario is not None:
