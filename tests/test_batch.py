@@ -71,6 +71,24 @@ def test_embedded_local_cluster_equals_serial(tmp_path):
     assert res == serial  # (the default size, one worker per CPU: tests/test_implant.py)
 
 
+def test_embedded_cluster_is_quiet_under_the_cli_logging():
+    """The in-process scheduler logs at INFO; under the CLI's logging set-up (a root handler on
+    stderr, level WARNING) none of it reaches the terminal, and the level is restored."""
+    import subprocess
+    import sys
+
+    code = (
+        "import logging, sys; logging.basicConfig(level=logging.WARNING, stream=sys.stderr);"
+        "from needleplan.batch import Task, run_tasks;"
+        "print(run_tasks([Task('a', abs, -1), Task('b', abs, -3)], None, workers=2));"
+        "print(logging.getLogger('distributed').level)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split()[:2] == ["[1,", "3]"]
+    assert "INFO" not in out.stderr, out.stderr
+    assert int(out.stdout.split()[-1]) != 40  # not left at ERROR
+
+
 @pytest.fixture
 def subprocess_cluster(tmp_path):
     cluster = SubprocessCluster(tmp_path, n_workers=2)

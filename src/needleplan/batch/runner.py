@@ -131,8 +131,7 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
     thread each, spawned with one BLAS/OpenMP thread, listening on 127.0.0.1 only, and no
     dashboard.
     """
-    import dask
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     if scheduler:
         with Client(scheduler, timeout="30s") as client:
@@ -140,6 +139,23 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
         return
     n = workers or default_workers()
     env = {f"distributed.nanny.pre-spawn-environ.{v}": "1" for v in _THREAD_VARS}
+    # the embedded scheduler and nannies run in this process and log at INFO through
+    # distributed's own handler; a run is quiet, so only errors while the cluster lives
+    quiet = logging.getLogger("distributed")
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)
+    try:
+        with _embedded_cluster(n, env) as client:
+            yield client
+    finally:
+        quiet.setLevel(level)
+
+
+@contextmanager
+def _embedded_cluster(n: int, env: dict[str, str]) -> Iterator[Any]:
+    import dask
+    from distributed import Client, LocalCluster
+
     with dask.config.set(env):
         with (
             LocalCluster(
