@@ -42,7 +42,14 @@ def counting(matrix):
     count["n"] += 1
     return linsolve.factorize(inner, matrix)
 linsolve.register_linear_solver("bench-count", counting)
-overrides = spec["overrides"] + ["simulation.linear_solver='bench-count'"]
+# a revision without a preset has the uniform 13 mm phantom as its default: drop the override
+from needleplan import scenario as _scenario
+known = getattr(_scenario, "MESH_PRESETS", {})
+overrides = [
+    o for o in spec["overrides"]
+    if not (o.startswith("mesh.preset=") and o.split("=", 1)[1].strip("'\"") not in known)
+]
+overrides += ["simulation.linear_solver='bench-count'"]
 sc = load_scenario(None, overrides)
 steps_done = []
 t_step = [time.perf_counter()]
@@ -116,6 +123,9 @@ def run_insertions(
     report_steps: bool = False,
 ) -> dict[str, Any]:
     """Time ``repeats`` insertions of the default scenario with ``overrides`` in a subprocess.
+
+    A ``mesh.preset=NAME`` override that the revision does not know is dropped: revisions
+    before presets (or before ``uniform``) had the uniform 13 mm phantom as their default.
 
     Returns the child's report (``runs``, ``peak_rss_mib``, ...) or, on timeout, ``timeout``
     with the per-step times reached.

@@ -3,9 +3,12 @@
 Both timed in the same run (set 5, the scenario's un-optimized pose, step 1 mm), so their
 ratio is comparable on a noisy machine:
 
-- ``old default``: the paper's nodal contact with node-to-tip relocation, plain linear tets
-  (``interaction.model = "nodal"``, ``material.element = "linear_tet"``);
-- ``new default``: whatever the embedded default scenario is now (embedded contact stations);
+- ``paper's model``: the paper's nodal contact with node-to-tip relocation, plain linear tets,
+  at the paper's resolution (``interaction.model = "nodal"``, ``material.element =
+  "linear_tet"``, ``mesh.preset = "paper"``: 653 nodes); the default before issue 7;
+- ``previous default``: embedded contact and nodal-volume tets at the paper's resolution
+  (``mesh.preset = "paper"``), the default until the band mesh;
+- ``new default``: whatever the embedded default scenario is now (the band mesh);
 - optional extra variants given with ``--variant NAME:override;override``.
 
 Usage: ``python benchmarks/bench_default_insertion.py [--repeats 3] [--out benchmarks/results]``.
@@ -25,7 +28,8 @@ from pathlib import Path
 from needleplan.insertion import simulate_insertion
 from needleplan.scenario import load_scenario
 
-OLD = ['interaction.model="nodal"', 'material.element="linear_tet"']
+OLD = ['interaction.model="nodal"', 'material.element="linear_tet"', "mesh.preset=paper"]
+PREVIOUS = ["mesh.preset=paper"]
 
 
 def time_variant(overrides: list[str], repeats: int) -> dict:
@@ -64,7 +68,11 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     ap.add_argument("--variant", action="append", default=[])
     args = ap.parse_args()
-    variants = {"old default (nodal, linear tets)": OLD, "new default": []}
+    variants = {
+        "old default (nodal, linear tets)": OLD,
+        "previous default (embedded, 653 nodes)": PREVIOUS,
+        "new default": [],
+    }
     for spec in args.variant:
         name, _, ov = spec.partition(":")
         variants[name] = [o for o in ov.split(";") if o]

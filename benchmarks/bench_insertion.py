@@ -91,7 +91,11 @@ def main() -> None:
     rows = []
     for size in args.sizes.split(","):
         nodes = 0 if size == "paper" else int(float(size.rstrip("k")) * 1000)
-        mesh = [f"mesh.element_size_mm={element_size_for_nodes(nodes)}"] if nodes else []
+        mesh = (
+            ["mesh.preset=uniform", f"mesh.element_size_mm={element_size_for_nodes(nodes)}"]
+            if nodes
+            else ["mesh.preset=paper"]
+        )
         repeats = args.repeats if size == "paper" else 1
         for name, over in variants.items():
             r = run_variant(mesh + over, repeats)

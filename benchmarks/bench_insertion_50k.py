@@ -15,7 +15,7 @@ if __name__ == "__main__":
     insertion_benchmark(
         "bench_insertion_50k",
         "Insertion on a ~50k-node phantom",
-        [f"mesh.element_size_mm={h}"],
+        ["mesh.preset=uniform", f"mesh.element_size_mm={h}"],
         repeats=1,
         warmup=0,
         timeout_s=2400.0,

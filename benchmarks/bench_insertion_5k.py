@@ -12,7 +12,7 @@ if __name__ == "__main__":
     insertion_benchmark(
         "bench_insertion_5k",
         "Insertion on a ~5k-node phantom",
-        [f"mesh.element_size_mm={h}"],
+        ["mesh.preset=uniform", f"mesh.element_size_mm={h}"],
         repeats=2,
         warmup=0,
         baseline_repeats=1,

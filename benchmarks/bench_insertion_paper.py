@@ -9,7 +9,7 @@ if __name__ == "__main__":
     insertion_benchmark(
         "bench_insertion_paper",
         "Insertion at the paper's resolution (653 nodes)",
-        ["mesh.element_size_mm=13.0"],
+        ["mesh.preset=paper"],
         repeats=5,
         warmup=1,
     )

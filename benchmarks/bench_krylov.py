@@ -4,7 +4,7 @@ The baseline is the same source with ``simulation.krylov_iterations=0`` (plain m
 refactoring whenever the residual falls less than ``newton_reuse_ratio`` per iteration). Both
 run the set-5 insertion to ``--depth`` mm on the given mesh, with each installed solver.
 
-``python benchmarks/bench_krylov.py [--repeats 1] [--depth 20] [--mesh band|default]``
+``python benchmarks/bench_krylov.py [--repeats 1] [--depth 20] [--mesh band|paper]``
 -> results/bench_krylov_<mesh>.{json,md}
 """
 
@@ -18,7 +18,7 @@ MESHES = {
         "mesh.band={half_width_mm=8.0,element_size_mm=5.0}",
         "mesh.axial_element_size_mm=6.5",
     ],
-    "default": [],
+    "paper": ["mesh.preset=paper"],  # 653 nodes, uniform
 }
 
 if __name__ == "__main__":

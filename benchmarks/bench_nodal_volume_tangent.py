@@ -33,7 +33,7 @@ from needleplan.fem.nodal_volume import NodalVolumeAssembler
 from needleplan.scenario import load_scenario
 
 MESHES = {
-    "default (653 nodes)": [],
+    "paper resolution (653 nodes)": ["mesh.preset=paper"],
     "band 5 mm (2624 nodes)": [
         "mesh.band={half_width_mm=10,element_size_mm=5}",
         "mesh.axial_element_size_mm=6.5",

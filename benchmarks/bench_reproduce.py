@@ -23,10 +23,10 @@ from pathlib import Path
 from _common import BASELINE_REV, child_env, export_revision, log, machine, write_results
 
 
-def run_once(src: Path | None, workers: int, threads: int) -> dict:
+def run_once(src: Path | None, workers: int, threads: int, extra: list[str]) -> dict:
     out = Path(tempfile.mkdtemp(prefix="bench-reproduce-")) / "out"
     cmd = [sys.executable, "-m", "needleplan", "reproduce", "--out", str(out), "--quiet",
-           "--workers", str(workers)]
+           "--workers", str(workers), *extra]
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, env=child_env(src, threads), stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)
@@ -50,13 +50,16 @@ def main() -> None:
     parser.add_argument("--no-baseline", action="store_true")
     args = parser.parse_args()
     info = machine()
+    # the baseline's default was the paper's resolution; today's default is the band mesh, so
+    # the current pipeline runs at the paper's resolution explicitly (one resolution)
     cases = [] if args.no_baseline else [("baseline", f"baseline ({BASELINE_REV})",
-                                          export_revision())]
-    cases.append(("current", "current", None))
+                                          export_revision(), [])]
+    cases.append(("current", "current (mesh.preset=paper)", None,
+                  ["--set", "mesh.preset=paper", "--no-paper-resolution"]))
     rows = []
-    for key, label, src in cases:
+    for key, label, src, extra in cases:
         # one BLAS / solver thread per process on both sides (the environment)
-        runs = [run_once(src, args.workers, threads=1) for _ in range(args.repeats)]
+        runs = [run_once(src, args.workers, 1, extra) for _ in range(args.repeats)]
         walls = [r["wall_s"] for r in runs]
         rows.append({"key": key, "label": label, "runs": runs,
                      "median_s": statistics.median(walls), "min_s": min(walls),

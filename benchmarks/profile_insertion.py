@@ -1,6 +1,6 @@
 """Profile one insertion of the default scenario (cProfile), optionally on a finer mesh.
 
-``python benchmarks/profile_insertion.py [--set mesh.element_size_mm=5.8] [--out FILE]``
+``python benchmarks/profile_insertion.py [--set mesh.preset=paper] [--out FILE]``
 prints the top functions by own time and by cumulative time, after one warm-up run.
 """
 
