@@ -38,10 +38,21 @@ from needleplan.scenario import load_scenario
 t_import = time.perf_counter() - t_import
 count = {"n": 0}
 inner = spec["solver"]
-def counting(matrix):
-    count["n"] += 1
-    return linsolve.factorize(inner, matrix)
-linsolve.register_linear_solver("bench-count", counting)
+from needleplan.fem import newton as _newton
+if hasattr(_newton, "factorize_free"):
+    # count where Newton factors, so the solver keeps its own path (the mixed form)
+    _ff = _newton.factorize_free
+    def _counted(*a, **k):
+        count["n"] += 1
+        return _ff(*a, **k)
+    _newton.factorize_free = _counted
+    solver_name = inner
+else:  # older revisions: a registered counting solver
+    def counting(matrix):
+        count["n"] += 1
+        return linsolve.factorize(inner, matrix)
+    linsolve.register_linear_solver("bench-count", counting)
+    solver_name = "bench-count"
 # a revision without a preset has the uniform 13 mm phantom as its default: drop the override
 from needleplan import scenario as _scenario
 known = getattr(_scenario, "MESH_PRESETS", {})
@@ -49,7 +60,7 @@ overrides = [
     o for o in spec["overrides"]
     if not (o.startswith("mesh.preset=") and o.split("=", 1)[1].strip("'\"") not in known)
 ]
-overrides += ["simulation.linear_solver='bench-count'"]
+overrides += [f"simulation.linear_solver='{solver_name}'"]
 sc = load_scenario(None, overrides)
 steps_done = []
 t_step = [time.perf_counter()]

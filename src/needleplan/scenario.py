@@ -390,6 +390,10 @@ class SimulationConfig(_Model):
     # used on systems of at least krylov_min_dofs free dofs
     krylov_iterations: Annotated[int, Field(ge=0, le=500)] = 40
     krylov_min_dofs: Annotated[int, Field(ge=0)] = 6000
+    # the largest relative residual a GMRES solve may leave far from convergence
+    krylov_forcing_max: Annotated[float, Field(ge=1e-8, lt=1)] = 1e-2
+    # refactor once a GMRES solve needed more than this many iterations (stale preconditioner)
+    krylov_refactor_after: Annotated[int, Field(ge=1, le=500)] = 8
 
     @field_validator("linear_solver")
     @classmethod
@@ -434,6 +438,8 @@ class SimulationConfig(_Model):
                 reuse_max_ratio=self.newton_reuse_ratio,
                 krylov_iterations=self.krylov_iterations,
                 krylov_min_dofs=self.krylov_min_dofs,
+                krylov_forcing_max=self.krylov_forcing_max,
+                krylov_refactor_after=self.krylov_refactor_after,
             ),
             max_state_iterations=self.max_state_iterations,
             pickup_radius=self.pickup_radius_elements,

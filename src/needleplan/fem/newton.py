@@ -63,7 +63,13 @@ class NewtonOptions:
         of exact Newton while factorizations become rare. When GMRES does not converge the
         tangent is refactored at the current state and solved directly.
     krylov_refactor_after : refactor for the next solve once a GMRES solve needed more than
-        this many iterations (the kept factorization has gone stale).
+        this many iterations (the kept factorization has gone stale). A solve costs 1/25 (Pardiso)
+        to 1/70 (SuperLU) of a factorization on the band mesh; 8 balances the two there
+        (benchmarks/bench_krylov_refactor.py).
+    krylov_forcing_max : the largest relative linear residual GMRES may leave (the forcing term
+        of inexact Newton): each solve stops at ``0.3 x`` the Newton tolerance over the residual,
+        clipped to [1e-8, krylov_forcing_max], so far from convergence the step is cheap and
+        near it accurate; the converged state is the same to the Newton tolerance.
     krylov_min_dofs : GMRES is used only for systems of at least this many free dofs; below,
         factorizations are cheaper than the tangent assemblies GMRES needs (measured: the
         653-node default insertion takes 8.6 s with GMRES against 6.5 s without).
@@ -79,14 +85,17 @@ class NewtonOptions:
     reuse_factorization: bool = False
     reuse_max_ratio: float = 0.2
     krylov_iterations: int = 0
-    krylov_refactor_after: int = 15
+    krylov_refactor_after: int = 8
     krylov_min_dofs: int = 0
+    krylov_forcing_max: float = 1e-2
 
     def __post_init__(self) -> None:
         if not (self.rtol > 0 and self.dtol > 0 and self.atol >= 0):
             raise ValueError("tolerances must be positive")
         if self.max_iterations < 1 or self.max_cutbacks < 0 or self.line_search_steps < 0:
             raise ValueError("iteration limits must be non-negative (max_iterations >= 1)")
+        if not 1e-8 <= self.krylov_forcing_max < 1:
+            raise ValueError("krylov_forcing_max must be in [1e-8, 1)")
         if self.krylov_iterations < 0 or self.krylov_refactor_after < 1 or self.krylov_min_dofs < 0:
             raise ValueError(
                 "krylov_iterations and krylov_min_dofs must be >= 0, krylov_refactor_after >= 1"
@@ -303,7 +312,8 @@ class _Increment:
     ) -> Array | None:
         """The Newton step (local dofs) for the current tangent ``K`` by preconditioned GMRES.
 
-        The linear residual is brought below ``0.3 relative_tol`` (capped to [1e-8, 1e-2]) of
+        The linear residual is brought below ``0.3 relative_tol`` (capped to [1e-8,
+        ``krylov_forcing_max``]) of
         the right-hand side, so that the step ends inside the Newton tolerance wherever the
         tangent is accurate; None when GMRES does not converge in ``krylov_iterations``.
         """
@@ -336,7 +346,7 @@ class _Increment:
         def counter(_: object) -> None:
             count[0] += 1
 
-        eta = float(np.clip(0.3 * relative_tol, 1e-8, 1e-2))
+        eta = float(np.clip(0.3 * relative_tol, 1e-8, self.opt.krylov_forcing_max))
         m = self.opt.krylov_iterations
         # scipy's GMRES tests the preconditioned residual, then the true one once per restart
         # cycle: allow a second cycle, and accept on the true residual (10x slack)
