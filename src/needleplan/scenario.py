@@ -393,7 +393,7 @@ class SimulationConfig(_Model):
     # the largest relative residual a GMRES solve may leave far from convergence
     krylov_forcing_max: Annotated[float, Field(ge=1e-8, lt=1)] = 1e-2
     # refactor once a GMRES solve needed more than this many iterations (stale preconditioner)
-    krylov_refactor_after: Annotated[int, Field(ge=1, le=500)] = 8
+    krylov_refactor_after: Annotated[int, Field(ge=1, le=500)] = 15
 
     @field_validator("linear_solver")
     @classmethod

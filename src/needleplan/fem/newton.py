@@ -63,9 +63,10 @@ class NewtonOptions:
         of exact Newton while factorizations become rare. When GMRES does not converge the
         tangent is refactored at the current state and solved directly.
     krylov_refactor_after : refactor for the next solve once a GMRES solve needed more than
-        this many iterations (the kept factorization has gone stale). A solve costs 1/25 (Pardiso)
-        to 1/70 (SuperLU) of a factorization on the band mesh; 8 balances the two there
-        (benchmarks/bench_krylov_refactor.py).
+        this many iterations (the kept factorization has gone stale). On the band mesh 8
+        refactors 21 times instead of 9 and solves 1206 times instead of 1884: 4 % faster with
+        SuperLU, 11 % slower with Pardiso on a quiet machine (benchmarks/bench_krylov_refactor.py),
+        so 15 stays.
     krylov_forcing_max : the largest relative linear residual GMRES may leave (the forcing term
         of inexact Newton): each solve stops at ``0.3 x`` the Newton tolerance over the residual,
         clipped to [1e-8, krylov_forcing_max], so far from convergence the step is cheap and
@@ -85,7 +86,7 @@ class NewtonOptions:
     reuse_factorization: bool = False
     reuse_max_ratio: float = 0.2
     krylov_iterations: int = 0
-    krylov_refactor_after: int = 8
+    krylov_refactor_after: int = 15
     krylov_min_dofs: int = 0
     krylov_forcing_max: float = 1e-2
 
