@@ -21,10 +21,10 @@ Stop rule ([choice], documented in docs/physics.md): every component changes by 
 ``tolerance_rel`` of a scale, or by less than an absolute floor (``min_step_mm`` for lengths,
 ``min_step_deg`` for angles), whichever is larger: 1 %, 0.1 mm, 0.1 degree here by default (the
 paper's rule, :data:`PAPER_STOP_RULE`), 0.1 %, 0.01 mm, 0.01 degree in the default scenario.
-The scale of the lengths (x_s, z_s, depth) is the
-depth, so the rule does not depend on where the coordinate origin is; that of each angle is its
-own magnitude. A single norm over mixed mm and degrees would be dominated by depth and x_s and
-stop too early. The paper's relative norm change is reported too.
+The scale of the lengths (x_s, z_s, depth) is the depth, so the rule does not depend on where
+the coordinate origin is; that of each angle is its own magnitude. A single norm over mixed mm
+and degrees would be dominated by depth and x_s and stop too early. The paper's relative norm
+change is reported too.
 
 Convergence is judged on the undamped fixed-point residual: the change that the paper's update
 would still make (proposal - simulated parameters), per component, under the rule above. With
