@@ -475,6 +475,11 @@ class OptimizerConfig(_Model):
     front_y_mm: float | None = None  # insertion surface y = front_y_mm (default: the mesh's max y)
     adaptive_damping: bool = False  # halve the step when it reverses (beyond the paper)
 
+    @property
+    def stop_rule(self) -> tuple[float, float, float]:
+        """(tolerance_rel, min_step_mm, min_step_deg), comparable with ``PAPER_STOP_RULE``."""
+        return (self.tolerance_rel, self.min_step_mm, self.min_step_deg)
+
 
 class OutputConfig(_Model):
     """What `needleplan simulate` writes besides result.json."""
@@ -691,8 +696,8 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return path, parsed
 
 
-#: The phantom's resolution fields: what a ``mesh.preset`` override resets.
-RESOLUTION_FIELDS = ("element_size_mm", "refinement", "band", "axial_element_size_mm")
+#: The phantom's resolution fields (those the presets set): what a ``mesh.preset`` override resets.
+RESOLUTION_FIELDS = tuple(dict.fromkeys(k for fields in MESH_PRESETS.values() for k in fields))
 
 
 def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]:

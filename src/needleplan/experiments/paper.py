@@ -135,11 +135,7 @@ def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None)
                 done.append(it)
                 say(iteration=len(done), error_mm=it.error_mm)
 
-            stop = (
-                PAPER_STOP_RULE
-                if task.method == "paper-rule"
-                else (opt.tolerance_rel, opt.min_step_mm, opt.min_step_deg)
-            )
+            stop = PAPER_STOP_RULE if task.method == "paper-rule" else opt.stop_rule
             res = optimize_insertion(
                 simulate,
                 targets,

@@ -92,8 +92,7 @@ def build_tasks(
 def follows_paper_rule(scenario: Scenario) -> bool:
     """Whether the scenario's optimizer is the paper's: undamped, with the paper's stop rule."""
     opt = scenario.optimizer
-    stop = (opt.tolerance_rel, opt.min_step_mm, opt.min_step_deg)
-    return not opt.adaptive_damping and stop == PAPER_STOP_RULE
+    return not opt.adaptive_damping and opt.stop_rule == PAPER_STOP_RULE
 
 
 def _resolution_key(scenario: Scenario) -> dict[str, Any]:
@@ -119,6 +118,11 @@ def second_resolution_tasks(
     return build_tasks(second, sets, (), False, 0, robustness)
 
 
+def task_key(task: Task, prefix: str = "") -> str:
+    """The runner's name of a task: ``set5-linefit`` (``prefix`` tells resolutions apart)."""
+    return f"{prefix}set{task.set_id}-{task.method}"
+
+
 def run_tasks(
     tasks: Sequence[Task],
     workers: int | None = None,
@@ -137,7 +141,7 @@ def run_tasks(
     n = max(1, min(workers or default_workers(), len(tasks)))
     if n == 1:
         return [run_task(t, report=progress) for t in tasks]
-    keys = keys or [f"set{t.set_id}-{t.method}" for t in tasks]
+    keys = keys or [task_key(t) for t in tasks]
     jobs = [RunnerTask(k, _run_task_data, asdict(t)) for k, t in zip(keys, tasks, strict=True)]
 
     def on_task(done: int, total: int, key: str | None) -> None:
@@ -207,8 +211,7 @@ def run_reproduction(
     t0 = time.perf_counter()
     tasks = build_tasks(sc, sets, baseline_sets, compare_linear, max_evaluations, robustness)
     second = second_resolution_tasks(sc, paper_scenario, sets, robustness)
-    keys = [f"set{t.set_id}-{t.method}" for t in tasks]
-    keys += [f"paper-resolution-set{t.set_id}-{t.method}" for t in second]
+    keys = [task_key(t) for t in tasks] + [task_key(t, "paper-resolution-") for t in second]
     results = run_tasks(tasks + second, workers, progress, keys)
     main = _table2_entries(results[: len(tasks)])
     paper_resolution: dict[str, Any] | None = None

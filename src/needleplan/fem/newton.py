@@ -314,9 +314,9 @@ class _Increment:
         """The Newton step (local dofs) for the current tangent ``K`` by preconditioned GMRES.
 
         The linear residual is brought below ``0.3 relative_tol`` (capped to [1e-8,
-        ``krylov_forcing_max``]) of
-        the right-hand side, so that the step ends inside the Newton tolerance wherever the
-        tangent is accurate; None when GMRES does not converge in ``krylov_iterations``.
+        ``krylov_forcing_max``]) of the right-hand side, so that the step ends inside the Newton
+        tolerance wherever the tangent is accurate; None when GMRES does not converge in
+        ``krylov_iterations``.
         """
         import scipy.sparse.linalg as spla
 
