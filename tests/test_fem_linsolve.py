@@ -60,6 +60,58 @@ def test_solvers_agree_with_dense_numpy(solver, rng):
             assert neg is not None and neg > 0
 
 
+def single_solvers():
+    out = [ScipySolver(o) for o in ("rcm", "mmd")]
+    out.append(pytest.param(ScipySolver("metis"), marks=needs_metis))
+    out.append(pytest.param(PardisoSolver(), marks=needs_pardiso))
+    return out
+
+
+@pytest.mark.parametrize("solver", single_solvers(), ids=repr)
+def test_single_precision_factors_solve_to_float32_accuracy(solver, rng):
+    """A float32 factor solves to about 1e-5 relative (far from double round-off, far better
+    than a preconditioner needs), takes and returns float64, and has the same inertia."""
+    for shift in (0.0, 3.1):
+        A = laplacian_3d(6, shift)
+        dense = A.toarray()
+        b = rng.standard_normal((A.shape[0], 2))
+        exact = np.linalg.solve(dense, b)
+        f = solver.factorize(A, single=True)
+        assert isinstance(f, Factor) and f.single
+        x = f(b)
+        assert x.dtype == np.float64 and f(b[:, 0]).dtype == np.float64
+        err = np.abs(x - exact).max() / np.abs(exact).max()
+        assert 1e-12 < err < 1e-4  # float32 accuracy: not round-off of double, nor worse
+        assert f.negative_eigenvalues == solver.factorize(A).negative_eigenvalues
+        assert not solver.factorize(A).single
+
+
+def test_single_precision_through_the_free_block_and_the_mixed_form(rng, monkeypatch):
+    """``factorize_free(single=True)``: float32 through the pinned block and the Schur factor
+    of the mixed form; a solver without single precision gives its double factor."""
+    from needleplan.fem.condensed import CondensedParts
+    from needleplan.fem.linsolve import factorize_free, supports_single_precision
+
+    monkeypatch.setattr(linsolve, "_EVER_FREE", type(linsolve._EVER_FREE)())
+    Lm = laplacian_3d(5, 0.0)
+    n = Lm.shape[0]
+    C = sp.random(10, n, density=0.05, random_state=3, format="csr")
+    w = rng.uniform(0.5, 2.0, 10)
+    parts = CondensedParts(Lm, C, w)
+    K = parts.matrix()
+    free = np.sort(rng.choice(n, 100, replace=False))
+    block = K.toarray()[np.ix_(free, free)]
+    b = rng.standard_normal(free.size)
+    exact = np.linalg.solve(block, b)
+    dense = linsolve.FunctionSolver(lambda m: np.linalg.inv(m.toarray()).__matmul__)
+    assert not supports_single_precision(dense) and supports_single_precision("scipy")
+    for solver, single in ((ScipySolver("mmd"), True), ("scipy", True), (dense, False)):
+        f = factorize_free(solver, K, free, parts, single=True)
+        assert bool(getattr(f, "single", False)) == single
+        err = np.abs(f(b) - exact).max() / np.abs(exact).max()
+        assert err < (1e-4 if single else 1e-10)
+
+
 def test_symmetric_superlu_reports_the_inertia():
     A = laplacian_3d(5, 2.7)
     f = ScipySolver("mmd").factorize(A)

@@ -216,16 +216,13 @@ def test_modified_newton_reaches_the_same_state_with_fewer_factorizations():
     assert modified.factorizations < modified.iterations
 
 
-@pytest.mark.parametrize(("refactor_after", "forcing_max"), [(8, 1e-2), (15, 1e-2), (2, 0.3)])
-def test_krylov_newton_matches_direct_newton_with_far_fewer_factorizations(
-    refactor_after, forcing_max
-):
-    """GMRES preconditioned by a kept factorization, across solves whose springs change.
+def _spring_sequence(options, solves=6):
+    """A sequence of solves of a sheared neo-Hookean block, each with a different low-rank
+    penalty spring set (as the embedded needle's contact stations) and a larger shear; each
+    state solved with ``options`` (kept factorization carried along) and by direct Newton.
 
-    A sequence of solves of a sheared neo-Hookean block, each with a different low-rank
-    penalty spring set (as the embedded needle's contact stations) and a larger shear: the
-    Krylov path must reach the states of direct Newton to solver tolerance while factorizing
-    far less often than once per solve.
+    Returns the worst difference of the states (relative to the largest displacement), the
+    total factorizations and GMRES iterations of the ``options`` runs.
     """
     from needleplan.fem.augmented import AugmentedAssembler
 
@@ -233,18 +230,11 @@ def test_krylov_newton_matches_direct_newton_with_far_fewer_factorizations(
     base = Assembler(mesh.nodes, mesh.tets, NeoHookean(lam=LAM, mu=MU))
     n = mesh.n_nodes
     rng = np.random.default_rng(7)
-    kry = NewtonOptions(
-        rtol=1e-10,
-        reuse_factorization=True,
-        krylov_iterations=40,
-        krylov_refactor_after=refactor_after,
-        krylov_forcing_max=forcing_max,
-    )
     direct = NewtonOptions(rtol=1e-10)
     u_k = u_d = None
     fact = None
-    total_fact = 0
-    solves = 6
+    total_fact = total_gmres = 0
+    worst = 0.0
     for k in range(solves):
         rows = rng.choice(3 * n, size=2 * (k + 1), replace=False)
         C = np.zeros((rows.size, 3 * n))
@@ -253,16 +243,64 @@ def test_krylov_newton_matches_direct_newton_with_far_fewer_factorizations(
         b = 0.05 * C.T @ rng.uniform(-0.5, 0.5, rows.size)
         asm = AugmentedAssembler(base, sp.csr_matrix(A), b)
         cons = NodalConstraints.fixed(nodes, (1.0 + 0.2 * k) * vals)
-        rk = solve_equilibrium(asm, cons, options=kry, u_start=u_k, factorization=fact)
+        rk = solve_equilibrium(asm, cons, options=options, u_start=u_k, factorization=fact)
         rd = solve_equilibrium(asm, cons, options=direct, u_start=u_d)
         fact, u_k, u_d = rk.factorization, rk.displacement, rd.displacement
         total_fact += rk.factorizations
+        total_gmres += rk.krylov_iterations
         scale = float(np.abs(rd.displacement).max())
-        assert np.abs(rk.displacement - rd.displacement).max() <= 1e-6 * scale
+        worst = max(worst, float(np.abs(rk.displacement - rd.displacement).max()) / scale)
         assert rk.krylov_iterations > 0
+    return worst, total_fact, total_gmres
+
+
+@pytest.mark.parametrize(("refactor_after", "forcing_max"), [(8, 1e-2), (15, 1e-2), (2, 0.3)])
+def test_krylov_newton_matches_direct_newton_with_far_fewer_factorizations(
+    refactor_after, forcing_max
+):
+    """GMRES preconditioned by a kept (double-precision) factorization, across solves whose
+    springs change: the Krylov path reaches the states of direct Newton to solver tolerance
+    while factorizing far less often than once per solve."""
+    kry = NewtonOptions(
+        rtol=1e-10,
+        reuse_factorization=True,
+        krylov_iterations=40,
+        krylov_refactor_after=refactor_after,
+        krylov_forcing_max=forcing_max,
+        krylov_single_precision=False,
+    )
+    solves = 6
+    worst, total_fact, _ = _spring_sequence(kry, solves)
+    assert worst <= 1e-6
     # a kept factorization serves several solves at the old threshold; a lower one refactors
     # more often (on this small block GMRES needs 9-15 iterations), never more than per solve
     assert total_fact <= (solves // 2 if refactor_after >= 15 else 2 * solves)
+
+
+@pytest.mark.parametrize("solver", ["scipy", "pardiso"])
+def test_a_single_precision_preconditioner_reaches_the_same_states(solver):
+    """The preconditioner factored in float32: the same states as direct Newton to solver
+    tolerance, GMRES iterations within a quarter of the double-precision preconditioner's
+    (plus the one or two after each refactorization, whose step GMRES now gives), and still
+    fewer factorizations than solves."""
+    from needleplan.fem.linsolve import available_linear_solvers
+
+    if solver not in available_linear_solvers():
+        pytest.skip(f"{solver} not installed")
+    runs = {}
+    for single in (False, True):
+        opt = NewtonOptions(
+            rtol=1e-10,
+            reuse_factorization=True,
+            krylov_iterations=40,
+            linear_solver=solver,
+            krylov_single_precision=single,
+        )
+        runs[single] = _spring_sequence(opt)
+    (w_d, _, g_d), (w_s, f_s, g_s) = runs[False], runs[True]
+    assert w_d <= 1e-6 and w_s <= 1e-6
+    assert f_s < 6
+    assert g_s <= 1.25 * g_d + 2 * f_s
 
 
 def test_krylov_is_skipped_below_its_size_threshold():

@@ -394,6 +394,9 @@ class SimulationConfig(_Model):
     krylov_forcing_max: Annotated[float, Field(ge=1e-8, lt=1)] = 1e-2
     # refactor once a GMRES solve needed more than this many iterations (stale preconditioner)
     krylov_refactor_after: Annotated[int, Field(ge=1, le=500)] = 15
+    # factor GMRES's preconditioner in single precision (where the solver can): same
+    # iterations, cheaper solves; false: double precision
+    krylov_single_precision: bool = True
 
     @field_validator("linear_solver")
     @classmethod
@@ -440,6 +443,7 @@ class SimulationConfig(_Model):
                 krylov_min_dofs=self.krylov_min_dofs,
                 krylov_forcing_max=self.krylov_forcing_max,
                 krylov_refactor_after=self.krylov_refactor_after,
+                krylov_single_precision=self.krylov_single_precision,
             ),
             max_state_iterations=self.max_state_iterations,
             pickup_radius=self.pickup_radius_elements,

@@ -16,7 +16,11 @@ of a symmetric matrix: 0 on a stable equilibrium) where the factorization provid
 
 Solvers may do work once per sparsity pattern (``analyse(matrix)``: a fill-reducing ordering,
 Pardiso's symbolic factorization) and reuse it for every matrix with that pattern;
-``factorize`` calls it by itself. ``register_linear_solver(name, solver)`` adds a solver object,
+``factorize`` calls it by itself. Solvers that say ``single_precision = True`` also factor in
+single precision on request (``factorize(matrix, single=True)``): half the memory traffic of a
+solve, for a factor accurate to about 1e-5, which is what a preconditioner needs
+(:func:`factorize_free`, Newton-Krylov in :mod:`needleplan.fem.newton`).
+``register_linear_solver(name, solver)`` adds a solver object,
 or a plain ``factory(A) -> solve`` function, under a name. Registrations live in the process that
 makes them: for work in spawned worker processes (``needleplan reproduce``, Dask), register at
 import time of a module that the workers import too, or pass the solver object itself (picklable).
@@ -62,6 +66,9 @@ class Factor:
     negative_eigenvalues : int or None
         Number of negative eigenvalues of the (symmetric) matrix, from the factorization's
         inertia; None when the factorization does not provide it (unsymmetric or pivoted LU).
+    single : bool
+        Factored in single precision: solves are accurate to about 1e-5 relative (a
+        preconditioner), not to round-off.
     """
 
     def __init__(
@@ -69,10 +76,12 @@ class Factor:
         solve: Solve,
         n: int,
         negative_eigenvalues: int | None | Callable[[], int | None] = None,
+        single: bool = False,
     ) -> None:
         self._solve = solve
         self.n = n
         self._neg = negative_eigenvalues
+        self.single = bool(single)
 
     def __call__(self, b: Array) -> Array:
         """Solve ``A x = b`` for b (n,) or (n, k)."""
@@ -142,6 +151,8 @@ class ScipySolver:
     orderings = ("auto", "metis", "rcm", "mmd", "colamd")
     #: it caches an analysis per sparsity pattern (see :func:`factorize_free`)
     pattern_reuse = True
+    #: it factors in single precision on request (``factorize(matrix, single=True)``)
+    single_precision = True
 
     def __init__(
         self, ordering: str = "auto", cache_patterns: int = 64, mixed_form: bool | None = None
@@ -201,8 +212,12 @@ class ScipySolver:
             self._cache.move_to_end(key)
         return perm
 
-    def factorize(self, matrix: sp.spmatrix) -> Factor:
-        """Factor the square sparse ``matrix``; returns a :class:`Factor`."""
+    def factorize(self, matrix: sp.spmatrix, single: bool = False) -> Factor:
+        """Factor the square sparse ``matrix``; returns a :class:`Factor`.
+
+        ``single``: factor in single precision (SuperLU's ``s`` routines), for a
+        preconditioner: solves accurate to about 1e-5 relative, about twice as fast.
+        """
         import scipy.sparse.linalg as spla
 
         _check_square(matrix)
@@ -211,6 +226,12 @@ class ScipySolver:
         perm = self.analyse(matrix)
         A = sp.csc_matrix(matrix)
         Ap = A if perm is None else sp.csc_matrix(A[perm][:, perm])
+        dtype = np.float32 if single else np.float64
+        if single:
+            Ap = Ap.astype(np.float32)
+        # backward error on the probe accepted from the symmetric mode: round-off of the
+        # precision (1e-10 in double; float32's epsilon is 1.2e-7)
+        backward_tol = 1e-4 if single else 1e-10
         spec = {"metis": "NATURAL", "rcm": "NATURAL", "mmd": "MMD_AT_PLUS_A", "colamd": "COLAMD"}
         lu = None
         if method != "colamd":
@@ -226,11 +247,11 @@ class ScipySolver:
         if lu is not None:
             # Without pivoting the factorization can be unstable on an indefinite matrix:
             # accept it only if its backward error on a probe vector is at round-off level.
-            probe = np.ones(n)
-            x = lu.solve(probe)
+            probe = np.ones(n, dtype=dtype)
+            x = lu.solve(probe).astype(np.float64)
             scale = float(abs(Ap).sum(axis=1).max()) * float(np.abs(x).max()) + 1.0
-            backward = float(np.abs(Ap @ x - probe).max())
-            if not (np.all(np.isfinite(x)) and backward <= 1e-10 * scale):
+            backward = float(np.abs(Ap @ x - 1.0).max())
+            if not (np.all(np.isfinite(x)) and backward <= backward_tol * scale):
                 lu = None
         symmetric = lu is not None
         if lu is None:
@@ -241,13 +262,20 @@ class ScipySolver:
         lu_ = lu
 
         if perm is None:
-            solve: Solve = lu_.solve
+            if single:
+
+                def solve(b: Array) -> Array:
+                    return lu_.solve(np.asarray(b, dtype=np.float32)).astype(np.float64)
+
+            else:
+                solve = lu_.solve
         else:
             inverse = np.empty_like(perm)
             inverse[perm] = np.arange(n)
 
             def solve(b: Array) -> Array:
-                return lu_.solve(np.ascontiguousarray(b[perm]))[inverse]
+                x = lu_.solve(np.ascontiguousarray(b[perm], dtype=dtype))
+                return x[inverse].astype(np.float64, copy=False)
 
         def inertia() -> int | None:
             # symmetric mode: A_p = L U with U = D L^T and equal row and column permutations,
@@ -256,7 +284,7 @@ class ScipySolver:
                 return None
             return int(np.count_nonzero(lu_.U.diagonal() < 0))
 
-        return Factor(solve, n, inertia)
+        return Factor(solve, n, inertia, single=single)
 
 
 class FunctionSolver:
@@ -301,9 +329,17 @@ class AutoSolver:
             log.debug("linear solver 'auto' is %r", self._chosen)
         return self._chosen
 
-    def factorize(self, matrix: sp.spmatrix) -> Solve:
-        """Factor with the chosen solver."""
-        return self.chosen().factorize(matrix)
+    def factorize(self, matrix: sp.spmatrix, single: bool = False) -> Solve:
+        """Factor with the chosen solver (``single``: in single precision, if it can)."""
+        chosen = self.chosen()
+        if single and supports_single_precision(chosen):
+            return chosen.factorize(matrix, single=True)  # type: ignore[call-arg]
+        return chosen.factorize(matrix)
+
+    @property
+    def single_precision(self) -> bool:
+        """Whether the chosen solver factors in single precision on request."""
+        return supports_single_precision(self.chosen())
 
     @property
     def prefers_mixed_form(self) -> bool:
@@ -449,8 +485,16 @@ class _FreeBlockFactor(Factor):
 
         neg = getattr(inner, "negative_eigenvalues", None) if isinstance(inner, Factor) else None
         super().__init__(
-            solve, free.size, (lambda: inner.negative_eigenvalues) if neg is not None else None
+            solve,
+            free.size,
+            (lambda: inner.negative_eigenvalues) if neg is not None else None,
+            single=bool(getattr(inner, "single", False)),
         )
+
+
+def supports_single_precision(solver: str | LinearSolver) -> bool:
+    """Whether ``solver`` factors in single precision on request (``single_precision`` says)."""
+    return bool(getattr(get_linear_solver(solver), "single_precision", False))
 
 
 def prefers_mixed_form(solver: str | LinearSolver) -> bool:
@@ -468,6 +512,7 @@ def factorize_free(
     matrix: sp.spmatrix,
     free: NDArray[np.int64],
     parts: CondensedParts | None = None,
+    single: bool = False,
 ) -> Solve:
     """Factor the block ``matrix[free][:, free]`` (a tangent reduced to its free dofs).
 
@@ -482,21 +527,32 @@ def factorize_free(
     a solver that :func:`prefers_mixed_form` then factors the mixed matrix of the free block
     instead, which solves the same system to round-off and reports the same inertia.
 
+    ``single``: factor in single precision where the solver can
+    (:func:`supports_single_precision`; else in double): a preconditioner's factor, accurate to
+    about 1e-5 relative (the result's ``single`` attribute says which it is).
+
     The pattern kept per matrix size depends on what this process factored before, so results
     are bitwise reproducible for the same sequence of solves in a process and agree otherwise
     to solver round-off (1e-14 mm on the default insertion).
     """
     s = get_linear_solver(solver)
     free = np.asarray(free, dtype=np.int64)
+    single = single and supports_single_precision(s)
     if parts is not None and prefers_mixed_form(s):
         n = parts.local.shape[0]
         g = parts.weights.size
-        inner = _factorize_block(s, parts.mixed_matrix(), np.r_[free, n + np.arange(g)])
+        inner = _factorize_block(s, parts.mixed_matrix(), np.r_[free, n + np.arange(g)], single)
         return _SchurFactor(inner, free.size, g)
-    return _factorize_block(s, sp.csr_matrix(matrix), free)
+    return _factorize_block(s, sp.csr_matrix(matrix), free, single)
 
 
-def _factorize_block(s: LinearSolver, M: sp.csr_matrix, free: NDArray[np.int64]) -> Solve:
+def _factor(s: LinearSolver, A: sp.spmatrix, single: bool) -> Solve:
+    return s.factorize(A, single=True) if single else s.factorize(A)  # type: ignore[call-arg]
+
+
+def _factorize_block(
+    s: LinearSolver, M: sp.csr_matrix, free: NDArray[np.int64], single: bool = False
+) -> Solve:
     if getattr(s, "pattern_reuse", False) and free.size < M.shape[0]:
         # Dofs never free so far (the supports) are left out altogether: pinning them would
         # only add fill. The others stay in the pattern, pinned when not free this time.
@@ -513,8 +569,8 @@ def _factorize_block(s: LinearSolver, M: sp.csr_matrix, free: NDArray[np.int64])
         inner_free = np.searchsorted(keep, free)
         A = pinned_matrix(sub, inner_free)
         if A is not None:
-            return _FreeBlockFactor(s.factorize(A), keep.size, inner_free)
-    return s.factorize(M[free][:, free])
+            return _FreeBlockFactor(_factor(s, A, single), keep.size, inner_free)
+    return _factor(s, M[free][:, free], single)
 
 
 class _SchurFactor(Factor):
@@ -535,7 +591,12 @@ class _SchurFactor(Factor):
             neg = getattr(inner, "negative_eigenvalues", None)
             return None if neg is None else int(neg) - g
 
-        super().__init__(solve, f, inertia if isinstance(inner, Factor) else None)
+        super().__init__(
+            solve,
+            f,
+            inertia if isinstance(inner, Factor) else None,
+            single=bool(getattr(inner, "single", False)),
+        )
 
 
 _EVER_FREE: OrderedDict[int, NDArray[np.bool_]] = OrderedDict()

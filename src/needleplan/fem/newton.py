@@ -74,6 +74,13 @@ class NewtonOptions:
     krylov_min_dofs : GMRES is used only for systems of at least this many free dofs; below,
         factorizations are cheaper than the tangent assemblies GMRES needs (measured: the
         653-node default insertion takes 8.6 s with GMRES against 6.5 s without).
+    krylov_single_precision : with GMRES, factor the preconditioner in single precision where
+        the linear solver can (:func:`~needleplan.fem.linsolve.supports_single_precision`):
+        its solves, most of an insertion's time, cost about half as much, and GMRES (whose
+        residuals are in double precision) needs as many iterations, since a kept factor is
+        far less accurate as a preconditioner than float32 round-off. The step after a
+        refactorization then comes from GMRES too (one or two iterations), not from the factor
+        alone; the converged state is the same to the Newton tolerance.
     """
 
     rtol: float = 1e-10
@@ -89,6 +96,7 @@ class NewtonOptions:
     krylov_refactor_after: int = 15
     krylov_min_dofs: int = 0
     krylov_forcing_max: float = 1e-2
+    krylov_single_precision: bool = True
 
     def __post_init__(self) -> None:
         if not (self.rtol > 0 and self.dtol > 0 and self.atol >= 0):
@@ -198,8 +206,11 @@ class _Increment:
             return self.asm.internal_force(u), None
         return self.tangent(u)
 
-    def refactor(self, u: Array, K: sp.csr_matrix | None) -> sp.csr_matrix:
-        """Factorize the reduced tangent at u; returns the tangent used (summed or not)."""
+    def refactor(self, u: Array, K: sp.csr_matrix | None, single: bool = False) -> sp.csr_matrix:
+        """Factorize the reduced tangent at u; returns the tangent used (summed or not).
+
+        ``single``: in single precision, where the solver can (a preconditioner).
+        """
         if K is None:
             _, K = self.tangent(u)
         parts = condensed_parts(K) if self.mixed else None
@@ -215,7 +226,7 @@ class _Increment:
         self.fact = None  # free the old factorization before computing the next
         solve = None
         if self.free.size:
-            solve = factorize_free(self.opt.linear_solver, K_loc, self.free, parts)
+            solve = factorize_free(self.opt.linear_solver, K_loc, self.free, parts, single)
         self.fact = Factorization(self.key, solve, K_fp)
         self.factorizations += 1
         return K
@@ -284,8 +295,17 @@ class _Increment:
                     or ratio > opt.reuse_max_ratio
                     or self.krylov
                 ):
-                    cache = (f_int, self.refactor(u, K))
+                    single = self.krylov and opt.krylov_single_precision
+                    cache = (f_int, self.refactor(u, K, single))
                     self.stale = False
+                    assert self.fact is not None
+                    if getattr(self.fact.solve, "single", False):
+                        # a single-precision factor is a preconditioner: the step from GMRES
+                        K = cache[1]
+                        d_loc = self._krylov_step(K, r_f, gap, tol / max(rnorm, 1e-300))
+                        if d_loc is None:  # not even with a fresh factor: refactor in double
+                            cache = (f_int, self.refactor(u, K))
+            if d_loc is None:
                 assert self.fact is not None
                 rhs = -r_f
                 if self.pd.size:

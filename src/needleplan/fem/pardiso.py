@@ -15,7 +15,10 @@ process; the solver then drives Pardiso's phases itself:
   has the same sparsity pattern;
 - a factorization's MKL memory is released as soon as its ``solve`` is dropped (the handle's
   numeric factor is freed; at most ``keep_idle`` handles keep their symbolic analysis for
-  reuse).
+  reuse);
+- on request (``factorize(matrix, single=True)``) the factorization and the solves run in
+  single precision (``iparm(28) = 1``): about 1.5x faster for a factor accurate to about 1e-5,
+  the preconditioner of Newton-Krylov (:mod:`needleplan.fem.newton`).
 """
 
 from __future__ import annotations
@@ -113,8 +116,9 @@ _ERRORS = {
 class _Handle:
     """One Pardiso instance (``pt``): a symbolic analysis and at most one numeric factor."""
 
-    def __init__(self, mtype: int) -> None:
+    def __init__(self, mtype: int, single: bool = False) -> None:
         self.mtype = mtype
+        self.single = bool(single)
         self.pt = np.zeros(64, dtype=np.int64)
         self.iparm = np.zeros(64, dtype=np.int32)
         self.key: bytes | None = None  # pattern of the analysis held
@@ -183,6 +187,7 @@ class _Handle:
         )
         self.iparm[0] = 1  # use the values in iparm (the defaults just set) ...
         self.iparm[34] = 1  # ... with zero-based ia/ja
+        self.iparm[27] = 1 if self.single else 0  # precision of the values, factor and solves
         # Iterative refinement only when pivots were perturbed (pardisoinit asks for two steps
         # always for symmetric indefinite matrices, which triples the cost of a solve; Newton
         # iterates anyway).
@@ -267,6 +272,8 @@ class PardisoSolver:
 
     #: it keeps the symbolic analysis of recent patterns (see ``linsolve.factorize_free``)
     pattern_reuse = True
+    #: it factors in single precision on request (``factorize(matrix, single=True)``)
+    single_precision = True
 
     def __init__(
         self,
@@ -318,17 +325,17 @@ class PardisoSolver:
                 pass
 
     # ------------------------------------------------------------------ handle pool
-    def _take(self, key: bytes, mtype: int) -> _Handle:
+    def _take(self, key: bytes, mtype: int, single: bool = False) -> _Handle:
         with self._lock:
             for i, h in enumerate(self._idle):
-                if h.key == key and h.mtype == mtype:
+                if h.key == key and h.mtype == mtype and h.single == single:
                     return self._idle.pop(i)
-            if self._idle and self._idle[0].mtype == mtype:
+            if self._idle and self._idle[0].mtype == mtype and self._idle[0].single == single:
                 h = self._idle.pop(0)  # the oldest idle one: drop its analysis
                 h.free()
                 h.init()
                 return h
-        h = _Handle(mtype)
+        h = _Handle(mtype, single)
         h.init()
         return h
 
@@ -359,8 +366,11 @@ class PardisoSolver:
             return max(1, int(self.threads))
         return 1 if n < self.threaded_from_dofs else 0
 
-    def prepare(self, matrix: sp.spmatrix) -> tuple[sp.csr_matrix, int]:
-        """The matrix as Pardiso reads it (upper triangle for symmetric) and its type."""
+    def prepare(self, matrix: sp.spmatrix, single: bool = False) -> tuple[sp.csr_matrix, int]:
+        """The matrix as Pardiso reads it (upper triangle for symmetric) and its type.
+
+        ``single``: with float32 values.
+        """
         A = sp.csr_matrix(matrix, dtype=np.float64)
         if A.shape[0] != A.shape[1]:
             raise ValueError(f"the matrix must be square, got shape {A.shape}")
@@ -376,6 +386,8 @@ class PardisoSolver:
             raise singular_error(" (an empty row)")
         A.indptr = A.indptr.astype(np.int32, copy=False)
         A.indices = A.indices.astype(np.int32, copy=False)
+        if single:
+            A = sp.csr_matrix((A.data.astype(np.float32), A.indices, A.indptr), shape=A.shape)
         return A, mtype
 
     def analyse(self, matrix: sp.spmatrix) -> None:
@@ -390,12 +402,16 @@ class PardisoSolver:
             self.analyses += 1
         self._give_back(h)
 
-    def factorize(self, matrix: sp.spmatrix) -> Factor:
-        """Factor ``matrix`` (square, sparse); the factor is freed when the result is dropped."""
-        A, mtype = self.prepare(matrix)
+    def factorize(self, matrix: sp.spmatrix, single: bool = False) -> Factor:
+        """Factor ``matrix`` (square, sparse); the factor is freed when the result is dropped.
+
+        ``single``: factor and solve in single precision (a preconditioner's factor, accurate
+        to about 1e-5 relative; right-hand sides and solutions stay float64 for the caller).
+        """
+        A, mtype = self.prepare(matrix, single)
         n = A.shape[0]
         key = pattern_key(A)
-        h = self._take(key, mtype)
+        h = self._take(key, mtype, single)
         h.threads = self._threads(n)
         try:
             if h.key == key:
@@ -413,7 +429,7 @@ class PardisoSolver:
         self.factorizations += 1
         neg = int(h.iparm[22]) if mtype == -2 else None
         solve = _HandleSolve(h)
-        factor = Factor(solve, n, neg)
+        factor = Factor(solve, n, neg, single=single)
         weakref.finalize(factor, self._give_back, h)
         if h.iparm[13] > 0:
             # Pivots were perturbed (by 1e-8 of the norm): fine on an indefinite matrix, but on
@@ -422,7 +438,10 @@ class PardisoSolver:
             full = sp.csr_matrix(matrix, dtype=np.float64)
             probe = np.ones(n)
             x = solve(probe)
-            if not (np.all(np.isfinite(x)) and np.abs(full @ x - probe).max() <= 1e-6):
+            if not (
+                np.all(np.isfinite(x))
+                and np.abs(full @ x - probe).max() <= (1e-3 if single else 1e-6)
+            ):
                 raise singular_error(f" ({int(h.iparm[13])} perturbed pivots in Pardiso)")
         return factor
 
@@ -434,10 +453,10 @@ class _HandleSolve:
         self.h = handle
 
     def __call__(self, b: Array) -> Array:
-        rhs = np.asfortranarray(b, dtype=np.float64)
+        rhs = np.asfortranarray(b, dtype=np.float32 if self.h.single else np.float64)
         x = self.h.call(33, None, rhs)
         assert x is not None
-        return np.ascontiguousarray(x)
+        return np.ascontiguousarray(x, dtype=np.float64)
 
 
 def _register() -> None:
