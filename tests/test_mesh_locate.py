@@ -99,3 +99,21 @@ def test_barycentric_and_interpolate_linear_field(phantom, locator):
     assert np.isnan(out[0]).all() and np.isfinite(out[1:]).all()
     with pytest.raises(ValueError, match="points 0"):
         barycentric_coordinates(phantom.nodes, phantom.tets, el2, pts)
+
+
+def test_lazy_locator_gives_the_eager_answers_and_inverts_only_what_it_tries(phantom):
+    """``lazy=True`` inverts the edge matrices of the candidates a query tries, not of every
+    element: bitwise the eager locator's answers, inside and outside, on a sheared mesh."""
+    rng = np.random.default_rng(4)
+    x = phantom.nodes + 0.05 * phantom.nodes[:, [1, 2, 0]]  # an affine deformation
+    eager = PointLocator(x, phantom.tets)
+    lazy = PointLocator(x, phantom.tets, lazy=True)
+    assert not lazy._have.any()
+    lo, hi = x.min(axis=0) - 3.0, x.max(axis=0) + 3.0
+    pts = rng.uniform(lo, hi, (40, 3))  # some inside, some just outside
+    a, b = eager.locate_nearest(pts), lazy.locate_nearest(pts)
+    assert 0 < a[2].sum() < pts.shape[0]
+    for u, v in zip(a, b, strict=True):
+        np.testing.assert_array_equal(u, v)
+    assert 0 < lazy._have.sum() < 0.5 * phantom.n_elements
+    np.testing.assert_array_equal(lazy._inv[lazy._have], eager._inv[lazy._have])

@@ -138,7 +138,7 @@ class EmbeddedInsertion(RunState):
         the cut. Farther out, an InsertionError is raised unless ``skip_outside``.
         """
         x = self.X + (self.u if u is None else u)
-        loc = PointLocator(x, self.tets)
+        loc = PointLocator(x, self.tets, lazy=True)
         elem, bary, inside = loc.locate_nearest(points, tol=1e-9)
         if not inside.all():
             out = np.flatnonzero(~inside)

@@ -135,7 +135,9 @@ def _release(run: EmbeddedInsertion, depth: float) -> tuple[Array, Array]:
     """The deformed point at the tip's ``depth`` and its reference (rest) position, mm."""
     point = run.p + depth * run.v
     x = run.X + run.u
-    elem, bary, inside = PointLocator(x, run.tets).locate_nearest(point[None, :], tol=1e-9)
+    elem, bary, inside = PointLocator(x, run.tets, lazy=True).locate_nearest(
+        point[None, :], tol=1e-9
+    )
     if not inside[0]:
         raise InsertionError(f"a seed at depth {depth:.2f} mm would be released outside the tissue")
     rest = bary[0] @ run.X[run.tets[elem[0]]]

@@ -130,7 +130,7 @@ def rest_positions(result: InsertionResult, tets: NDArray[np.int64], points: Arr
     mesh use the nearest element's coordinates (extrapolation).
     """
     deformed = result.reference_nodes + result.displacement
-    loc = PointLocator(deformed, tets)
+    loc = PointLocator(deformed, tets, lazy=True)
     elements, bary, _ = loc.locate_nearest(np.asarray(points, np.float64).reshape(-1, 3))
     return np.einsum("pa,pak->pk", bary, result.reference_nodes[tets[elements]])
 

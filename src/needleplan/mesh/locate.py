@@ -141,6 +141,11 @@ class PointLocator:
     k : int
         Number of nearest centroids tried first (doubled for unresolved points, as far as a
         point can still be inside an element not yet tried).
+    lazy : bool
+        Invert an element's edge matrix only when a query first tries it, instead of all at
+        construction (which also refuses degenerate tets up front). For locators built anew
+        on every deformed configuration and asked about a few points: the same answers,
+        without the cost of inverting every element.
 
     Notes
     -----
@@ -150,7 +155,9 @@ class PointLocator:
     Memory: one 3 x 3 inverse per element (72 bytes) plus the tree.
     """
 
-    def __init__(self, mesh: Any, tets: ArrayLike | None = None, *, k: int = 8) -> None:
+    def __init__(
+        self, mesh: Any, tets: ArrayLike | None = None, *, k: int = 8, lazy: bool = False
+    ) -> None:
         if tets is None:
             nodes_a = np.asarray(mesh.nodes, dtype=np.float64)
             tets_a = np.asarray(mesh.tets, dtype=np.int64)
@@ -167,9 +174,23 @@ class PointLocator:
         x = nodes_a[tets_a]
         self._centroids = x.mean(axis=1)
         self._reach = float(np.sqrt(((x - self._centroids[:, None, :]) ** 2).sum(axis=2)).max())
-        self._inv = _inverse_edge_matrices(nodes_a, tets_a)
+        m = tets_a.shape[0]
+        if lazy:
+            self._inv = np.zeros((m, 3, 3))
+            self._have = np.zeros(m, dtype=bool)
+        else:
+            self._inv = _inverse_edge_matrices(nodes_a, tets_a)
+            self._have = np.ones(m, dtype=bool)
         self._origin = x[:, 0, :]
         self._tree = cKDTree(self._centroids)
+
+    def _inverses(self, elements: NDArray[np.int64]) -> NDArray[np.float64]:
+        """Inverse edge matrices (..., 3, 3) of ``elements`` (...), computed on first use."""
+        missing = np.unique(elements[~self._have[elements]])
+        if missing.size:
+            self._inv[missing] = _inverse_edge_matrices(self.nodes, self.tets[missing])
+            self._have[missing] = True
+        return self._inv[elements]
 
     @property
     def n_elements(self) -> int:
@@ -213,7 +234,7 @@ class PointLocator:
             dist = dist.reshape(todo.size, k)
             cand = cand.reshape(todo.size, k)
             lam = _barycentric_from_inverse(
-                self._inv[cand], self._origin[cand], p[todo][:, None, :]
+                self._inverses(cand), self._origin[cand], p[todo][:, None, :]
             )  # (t, k, 4)
             worst = lam.min(axis=2)  # (t, k)
             ok = worst >= -tol

@@ -63,7 +63,7 @@ def relocate_to_point(
     min_dihedral_deg : smallest dihedral angle allowed in any incident element
     """
     x = reference_nodes + displacement
-    locator = PointLocator(x, tets)
+    locator = PointLocator(x, tets, lazy=True)
     elem, bary, inside = locator.locate_nearest(point[None, :], tol=1e-9)
     if not inside[0]:
         return None
