@@ -27,6 +27,15 @@ RESULTS = Path(__file__).resolve().parent / "results"
 #: main before issue 8 (performance): SuperLU with MMD ordering, eager imports.
 BASELINE_REV = "8d6c8be"
 PAPER_SECONDS = 70 * 60.0
+#: the paper's model, the only one the baseline revision has: nodal contact with node-to-tip
+#: relocation and plain linear tets (the current default is the embedded needle on
+#: nodal-volume tets); current rows of the "paper" model pin it, so that their ratio to the
+#: baseline compares the same work
+PAPER_MODEL = ['interaction.model="nodal"', 'material.element="linear_tet"']
+MODELS = {
+    "paper": ("paper's model (nodal contact, linear tets)", PAPER_MODEL),
+    "default": ("default model (embedded needle, nodal-volume tets)", []),
+}
 
 _CHILD = r"""
 import json, os, sys, time
@@ -211,7 +220,11 @@ def fmt(x: float | None, digits: int = 2) -> str:
 
 
 def table(rows: list[dict[str, Any]], baseline_key: str = "baseline") -> list[str]:
-    """Markdown table: median, min, max, ratio to the baseline, memory, Newton, factorizations."""
+    """Markdown table: median, min, max, ratio to the baseline, memory, Newton, factorizations.
+
+    The ratio is given only for rows of the baseline's model (``model`` "paper", or rows
+    without a model); other rows do other work.
+    """
     base = next((r for r in rows if r["key"] == baseline_key), None)
     lines = [
         "| variant | nodes | median s | min s | max s | vs baseline | peak MiB | Newton its "
@@ -228,7 +241,9 @@ def table(rows: list[dict[str, Any]], baseline_key: str = "baseline") -> list[st
             continue
         ratio = (
             f"{base['median_s'] / r['median_s']:.2f}x"
-            if base is not None and "median_s" in base
+            if base is not None and "median_s" in base and r.get("model", "paper") == "paper"
+            else "- (other model)"
+            if r.get("model", "paper") != "paper"
             else "-"
         )
         lines.append(
@@ -259,12 +274,14 @@ def insertion_benchmark(
     baseline_repeats: int | None = None,
     timeout_s: float | None = None,
     baseline_timeout_s: float | None = None,
+    models: str = "paper,default",
 ) -> dict[str, Any]:
     """One insertion workload: the baseline and the current pipeline's solvers, same run.
 
     Command-line options (``argv``): ``--repeats``, ``--warmup``, ``--baseline-repeats``,
     ``--timeout-s``, ``--baseline-timeout-s`` (0: skip the baseline), ``--no-baseline``,
-    ``--variants auto,scipy``.
+    ``--variants auto,scipy`` (linear solvers), ``--models paper,default`` (:data:`MODELS`:
+    the baseline's model, pinned, and the current default model).
     """
     import argparse
 
@@ -276,32 +293,48 @@ def insertion_benchmark(
     parser.add_argument("--baseline-timeout-s", type=float, default=baseline_timeout_s)
     parser.add_argument("--no-baseline", action="store_true")
     parser.add_argument("--variants", default="auto,scipy")
+    parser.add_argument("--models", default=models)
     args = parser.parse_args(argv)
     info = machine()
-    variants: list[tuple[str, str, Path | None, str, int]] = []
+    # (key, label, source tree, solver, repeats, model, model overrides)
+    variants: list[tuple[str, str, Path | None, str, int, str, list[str]]] = []
     if not args.no_baseline and args.baseline_timeout_s != 0:
         variants.append(
             (
                 "baseline",
-                f"baseline ({BASELINE_REV}: SuperLU MMD)",
+                f"baseline ({BASELINE_REV}: SuperLU MMD; the paper's model)",
                 export_revision(),
                 "scipy",
                 args.baseline_repeats or args.repeats,
+                "paper",
+                [],
             )
         )
     labels = {
-        "auto": "current, 'auto' (Pardiso if installed)",
-        "scipy": "current, 'scipy' (SuperLU + METIS if pymetis)",
-        "pardiso": "current, 'pardiso'",
+        "auto": "'auto' (Pardiso if installed)",
+        "scipy": "'scipy' (SuperLU + METIS if pymetis)",
+        "pardiso": "'pardiso'",
     }
-    for v in args.variants.split(","):
-        variants.append((v, labels.get(v, f"current, {v!r}"), None, v, args.repeats))
+    for model in [m for m in args.models.split(",") if m]:
+        model_label, model_overrides = MODELS[model]
+        for v in args.variants.split(","):
+            variants.append(
+                (
+                    f"{model}-{v}",
+                    f"current, {model_label}, {labels.get(v, repr(v))}",
+                    None,
+                    v,
+                    args.repeats,
+                    model,
+                    model_overrides,
+                )
+            )
     rows = []
-    for key, label, src, solver, n in variants:
+    for key, label, src, solver, n, model, extra in variants:
         log(f"{name}: {label} x{n} ...")
         limit = args.baseline_timeout_s if key == "baseline" else args.timeout_s
-        rep = summarize(run_insertions(src, overrides, solver, n, args.warmup, limit))
-        rep.update(key=key, label=label, solver_name=solver)
+        rep = summarize(run_insertions(src, overrides + extra, solver, n, args.warmup, limit))
+        rep.update(key=key, label=label, solver_name=solver, model=model)
         rows.append(rep)
         if "median_s" in rep:
             log(
@@ -312,7 +345,7 @@ def insertion_benchmark(
             log(f"  did not finish in {limit} s ({len(rep.get('steps_done', []))} steps)")
     base = next((r for r in rows if r["key"] == "baseline" and "targets_final" in r), None)
     for r in rows:
-        if base is not None and "targets_final" in r:
+        if base is not None and "targets_final" in r and r["model"] == "paper":
             import numpy as np
 
             r["targets_differ_from_baseline_mm"] = float(
@@ -325,10 +358,11 @@ def insertion_benchmark(
         f"{info['cpus']} CPUs (load {info['load_avg_1min']:.1f} at start), one thread per run; "
         f"`python benchmarks/{name}.py {' '.join(argv if argv is not None else sys.argv[1:])}`",
         "",
-        f"Scenario: default with `{' '.join(overrides) or '(no overrides)'}`. Wall time of "
-        "`needleplan.simulate` per insertion (after "
+        f"Scenario: default with `{' '.join(overrides) or '(no overrides)'}`; the paper's "
+        f"model adds `{' '.join(PAPER_MODEL)}` (the baseline revision has only that model). "
+        "Wall time of `needleplan.simulate` per insertion (after "
         f"{args.warmup} untimed warm-up run(s) in the same process); peak = VmHWM of the "
-        "process; vs baseline = baseline median / this median.",
+        "process; vs baseline = baseline median / this median, for the same model only.",
         "",
         *table(rows),
         "",

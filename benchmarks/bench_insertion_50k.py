@@ -2,7 +2,9 @@
 
 Long: run it in the background. Each variant has a time limit (``--timeout-s``, default
 2400 s; the baseline ``--baseline-timeout-s``, default 600 s: SuperLU did not factor one
-146k-dof tangent in 300 s); a run that hits it reports the steps it finished.
+146k-dof tangent in 300 s); a run that hits it reports the steps it finished. By default only
+the current default model runs (``--models default``; the paper's nodal model did 13 of its 55
+steps in 2700 s on 16 December): ``--models paper,default`` for both.
 ``python benchmarks/bench_insertion_50k.py`` -> results/bench_insertion_50k.{json,md}
 """
 
@@ -20,4 +22,5 @@ if __name__ == "__main__":
         warmup=0,
         timeout_s=2400.0,
         baseline_timeout_s=600.0,
+        models="default",
     )
