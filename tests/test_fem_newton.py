@@ -315,3 +315,23 @@ def test_krylov_is_skipped_below_its_size_threshold():
     for bad in (0.0, 1.0, 1e-9):
         with pytest.raises(ValueError, match="krylov_forcing_max"):
             NewtonOptions(krylov_forcing_max=bad)
+
+
+def test_a_single_precision_factor_is_never_reused_as_a_direct_solver():
+    """A kept float32 factor handed to a solve that does not use GMRES (below its size
+    threshold) is refactored in double precision: modified Newton then converges to the
+    direct Newton state, instead of stalling on a factor accurate to 1e-5."""
+    mesh, nodes, vals = sheared_block(shear=2.0)
+    asm = Assembler(mesh.nodes, mesh.tets, NeoHookean(lam=LAM, mu=MU))
+    cons = NodalConstraints.fixed(nodes, vals)
+    kry = NewtonOptions(rtol=1e-10, reuse_factorization=True, krylov_iterations=40)
+    first = solve_equilibrium(asm, cons, options=kry)
+    assert first.factorization is not None and first.factorization.solve.single
+    modified = NewtonOptions(rtol=1e-10, reuse_factorization=True)  # no GMRES
+    cons2 = NodalConstraints.fixed(nodes, 1.01 * vals)  # close: the kept factor would do
+    again = solve_equilibrium(
+        asm, cons2, options=modified, u_start=first.displacement, factorization=first.factorization
+    )
+    assert again.factorizations >= 1 and not again.factorization.solve.single
+    ref = solve_equilibrium(asm, cons2, options=NewtonOptions(rtol=1e-10))
+    np.testing.assert_allclose(again.displacement, ref.displacement, atol=1e-8)

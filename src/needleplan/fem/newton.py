@@ -187,6 +187,8 @@ class _Increment:
         self.krylov_iterations = 0
         self.stale = False  # the kept factorization needed many GMRES iterations last time
         self.krylov = options.krylov and self.free.size >= options.krylov_min_dofs
+        if self.fact is not None and not self.krylov and getattr(self.fact.solve, "single", False):
+            self.fact = None  # a single-precision preconditioner cannot be a direct solver
         # the linear solver factors condensed tangents in their mixed form: ask the assembler
         # for tangents with the coupling unsummed (needleplan.fem.condensed)
         self.mixed = prefers_mixed_form(options.linear_solver)
