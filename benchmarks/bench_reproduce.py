@@ -20,7 +20,15 @@ import tempfile
 import time
 from pathlib import Path
 
-from _common import BASELINE_REV, child_env, export_revision, log, machine, write_results
+from _common import (
+    BASELINE_REV,
+    PAPER_MODEL,
+    child_env,
+    export_revision,
+    log,
+    machine,
+    write_results,
+)
 
 
 def run_once(src: Path | None, workers: int, threads: int, extra: list[str]) -> dict:
@@ -48,14 +56,27 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--no-baseline", action="store_true")
+    parser.add_argument("--cases", default="defaults,same-work",
+                        help="current runs: 'defaults' (every default task of today's "
+                             "command), 'same-work' (the baseline's tasks and model)")
     args = parser.parse_args()
     info = machine()
     # the baseline's default was the paper's resolution; today's default is the band mesh, so
     # the current pipeline runs at the paper's resolution explicitly (one resolution)
     cases = [] if args.no_baseline else [("baseline", f"baseline ({BASELINE_REV})",
                                           export_revision(), [])]
-    cases.append(("current", "current (mesh.preset=paper)", None,
-                  ["--set", "mesh.preset=paper", "--no-paper-resolution"]))
+    current = ["--set", "mesh.preset=paper", "--no-paper-resolution"]
+    if "defaults" in args.cases:
+        cases.append(("current", "current, all its default tasks (mesh.preset=paper)", None,
+                      current))
+    if "same-work" in args.cases:
+        # the baseline's tasks (Nelder-Mead on 1, 5, 9; the paper's rule on 9 sets; linear) on
+        # the baseline's model: the ratio of this row is the speed-up of the same work
+        same = [*current, "--no-robustness"]
+        for o in (*PAPER_MODEL, "optimizer.tolerance_rel=0.01", "optimizer.min_step_mm=0.1",
+                  "optimizer.min_step_deg=0.1", "optimizer.max_iterations=10"):
+            same += ["--set", o]
+        cases.append(("same-work", "current, the baseline's tasks and model", None, same))
     rows = []
     for key, label, src, extra in cases:
         # one BLAS / solver thread per process on both sides (the environment)
@@ -73,7 +94,11 @@ def main() -> None:
         "",
         f"{info['date_utc']}, revision {info['revision']}, {info['cpus']} CPUs (load "
         f"{info['load_avg_1min']:.1f} at start), `--workers {args.workers}`; "
-        f"`python benchmarks/bench_reproduce.py --repeats {args.repeats}`",
+        f"`python benchmarks/bench_reproduce.py {' '.join(sys.argv[1:])}`. The baseline "
+        "ran Nelder-Mead on sets 1, 5, 9, the paper's rule on 9 sets and the linear model; "
+        "today's command also runs the tight stop rule, the paper's rule as its own task and "
+        "six robustness insertions per plan, on the embedded model: only the same-work row's "
+        "ratio compares the same work.",
         "",
         "| variant | median s | min s | max s | vs baseline | peak MiB (largest process) "
         "| simulations (9 sets, paper's method) | last errors mm |",
