@@ -3,8 +3,8 @@
 Each revision's ``src`` is exported with ``git archive`` (``HEAD`` = the working tree's
 ``src``) and timed in a fresh subprocess, ``--repeats`` insertions each, one thread.
 
-Usage: ``python benchmarks/bench_band_revisions.py [--base 5ed34b2] [--repeats 2]``.
-Writes ``results/bench_band_revisions.json`` and ``.md``.
+Usage: ``python benchmarks/bench_band_revisions.py [--base 5ed34b2] [--repeats 2] [--name N]``.
+Writes ``results/<N>.json`` and ``.md`` (default ``bench_band_revisions``).
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--base", default="5ed34b2")
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--name", default="bench_band_revisions")
     args = parser.parse_args()
     info = machine()
     rows = []
@@ -56,7 +57,8 @@ def main() -> None:
     lines = [
         f"{info['date_utc']}, revision {info['revision']}, {info['cpus']} CPUs (load "
         f"{info['load_avg_1min']:.1f} at start), one thread; `python "
-        f"benchmarks/bench_band_revisions.py --base {args.base} --repeats {args.repeats}` "
+        f"benchmarks/bench_band_revisions.py --base {args.base} --repeats {args.repeats} "
+        f"--name {args.name}` "
         f"({sys.executable})",
         "",
         "| revision | insertion s (each run) | Newton its | error mm |",
@@ -65,7 +67,7 @@ def main() -> None:
     for r in rows:
         walls = ", ".join(f"{w:.1f}" for w in r["walls"])
         lines.append(f"| {r['revision']} | {walls} | {r['newton']} | {r['error_mm']:.6f} |")
-    write_results("bench_band_revisions", {"machine": info, "rows": rows}, lines)
+    write_results(args.name, {"machine": info, "rows": rows}, lines)
     print("\n".join(lines))
 
 
