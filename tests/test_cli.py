@@ -203,3 +203,17 @@ def test_validate_runs_the_checks_of_a_build_and_rejects_non_finite_values(tmp_p
     binary.write_bytes(b"\xff\xfe\x00junk")
     res = runner.invoke(app, ["validate", str(binary)])
     assert res.exit_code == 2 and "b.toml" in res.output and "UTF-8" in res.output
+
+
+def test_the_cli_starts_without_numpy():
+    """Importing the package and the CLI (every command's start-up, the help) loads neither
+    numpy nor scipy nor matplotlib: they cost 0.1-1 s and are imported on first use."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, needleplan, needleplan.cli, needleplan.errors\n"
+        "heavy = [m for m in ('numpy', 'scipy', 'matplotlib') if m in sys.modules]\n"
+        "assert not heavy, heavy\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

@@ -29,8 +29,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
-
 
 class NeedleplanError(Exception):
     """Base class of all needleplan errors."""
@@ -83,6 +81,8 @@ class PointOutsideMeshError(MeshError):
     """
 
     def __init__(self, message: str, indices: Any) -> None:
+        import numpy as np  # lazily: importing the errors (the CLI does) loads no numpy
+
         super().__init__(message)
         self.indices = np.asarray(indices, dtype=np.int64)
 
@@ -159,6 +159,8 @@ def as_index_array(values: Any, what: str, error: type[NeedleplanError] = MeshEr
     -------
     numpy.ndarray of int64, same shape.
     """
+    import numpy as np
+
     a = np.asarray(values)
     if a.dtype == np.bool_:
         raise error(f"{what} must be integers, got booleans")
