@@ -294,6 +294,12 @@ def insertion_benchmark(
     parser.add_argument("--no-baseline", action="store_true")
     parser.add_argument("--variants", default="auto,scipy")
     parser.add_argument("--models", default=models)
+    parser.add_argument(
+        "--max-memory-GB",
+        type=float,
+        help="raise the current runs' memory cap (limits.max_memory_GB): the estimate refuses "
+        "work it expects not to fit; the run's measured peak is in the table",
+    )
     args = parser.parse_args(argv)
     info = machine()
     # (key, label, source tree, solver, repeats, model, model overrides)
@@ -317,6 +323,8 @@ def insertion_benchmark(
     }
     for model in [m for m in args.models.split(",") if m]:
         model_label, model_overrides = MODELS[model]
+        if args.max_memory_GB is not None:
+            model_overrides = [*model_overrides, f"limits.max_memory_GB={args.max_memory_GB}"]
         for v in args.variants.split(","):
             variants.append(
                 (
