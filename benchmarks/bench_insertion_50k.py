@@ -17,7 +17,9 @@ if __name__ == "__main__":
     insertion_benchmark(
         "bench_insertion_50k",
         "Insertion on a ~50k-node phantom",
-        ["mesh.preset=uniform", f"mesh.element_size_mm={h}"],
+        # the time series is not written by the benchmark; without it the memory estimate
+        # does not count kept frames
+        ["mesh.preset=uniform", f"mesh.element_size_mm={h}", "output.time_series=false"],
         repeats=1,
         warmup=0,
         timeout_s=2400.0,
