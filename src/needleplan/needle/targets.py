@@ -70,7 +70,7 @@ class MaterialPoints:
         """
         if len(self) == 0:
             return
-        elements, bary, inside = PointLocator(current_nodes, tets).locate_nearest(
+        elements, bary, inside = PointLocator(current_nodes, tets, lazy=True).locate_nearest(
             current_positions, tol=1e-9
         )
         if not inside.all():
