@@ -227,3 +227,53 @@ def test_results_are_identical_in_a_spawned_worker_process():
     assert not p.pose.insertion_point.flags.writeable
     assert not p.tissue.mesh.nodes.flags.writeable
     assert not p.tissue.mesh.node_sets["bottom"].flags.writeable
+
+
+@pytest.mark.parametrize(
+    ("model", "extra"),
+    [
+        ('interaction.model="nodal"', 'material.element="linear_tet"'),
+        ('interaction.model="embedded"', "simulation.krylov_min_dofs=0"),
+    ],
+    ids=["nodal-modified-newton", "embedded-newton-krylov"],
+)
+def test_a_kept_factorization_is_freed_before_the_next_is_computed(model, extra):
+    """Two factors of a large mesh need not fit in memory at once: whenever an insertion
+    factorizes, no earlier factor of it is still alive (the run and the last result hand the
+    kept one over instead of holding it through the next solve)."""
+    import gc
+    import weakref
+
+    import needleplan as npl
+    from needleplan.fem.linsolve import ScipySolver, register_linear_solver
+    from needleplan.scenario import load_scenario
+
+    inner = ScipySolver("rcm", mixed_form=False)
+    live: list[int] = []
+    alive_at_factorization: list[int] = []
+
+    class Tracking:
+        def factorize(self, matrix):
+            gc.collect()
+            alive_at_factorization.append(len(live))
+            f = inner.factorize(matrix)
+            token = object()
+            live.append(id(token))
+            weakref.finalize(f, live.remove, id(token))
+            return f
+
+    register_linear_solver("test-tracking", Tracking())
+    sc = load_scenario(
+        None,
+        [
+            "mesh.preset=paper",
+            "needle.depth_mm=20",
+            "simulation.linear_solver='test-tracking'",
+            model,
+            extra,
+        ],
+    )
+    result, _ = npl.simulate(sc)
+    assert len(alive_at_factorization) >= 2  # a refactorization with an older factor kept
+    assert max(alive_at_factorization) == 0
+    assert result.steps[-1].depth_mm == pytest.approx(20.0)

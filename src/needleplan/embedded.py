@@ -294,9 +294,9 @@ class EmbeddedInsertion(RunState):
                 u_start=self.u,
                 f_start=self.f,
                 options=st.newton,
-                factorization=self.factorization,
+                factorization=self.take_factorization(),
             )
-            self.factorization = eq.factorization
+            self.factorization = eq.take_factorization()
             newton_its += eq.iterations
             self.f = forces
             self.u, reaction = eq.displacement.copy(), eq.reaction

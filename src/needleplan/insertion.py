@@ -273,6 +273,15 @@ class RunState:
         self.puncture_depth: float | None = None
         self.factorization: Any = None  # reduced tangent factorization, reused between solves
 
+    def take_factorization(self) -> Any:
+        """The kept factorization, handed over to the next solve.
+
+        The solve frees it when it refactors, before computing the next one, so two factors of
+        a large mesh need not fit in memory at once.
+        """
+        fact, self.factorization = self.factorization, None
+        return fact
+
 
 class _Insertion(RunState):
     """Mutable state of one insertion run of the paper's nodal model (internal)."""
@@ -402,10 +411,10 @@ class _Insertion(RunState):
                 f_start=self.f,
                 options=st.newton,
                 start_state=self.cache,
-                factorization=self.factorization,
+                factorization=self.take_factorization(),
             )
             self.cache = (eq.internal_force.reshape(-1), eq.tangent)
-            self.factorization = eq.factorization
+            self.factorization = eq.take_factorization()
             newton_its += eq.iterations
             self.u, self.f, reaction = eq.displacement.copy(), forces, eq.reaction
             nodes = self.needle_nodes()

@@ -156,6 +156,11 @@ class EquilibriumResult:
     factorization: Factorization | None = field(default=None, repr=False)
     krylov_iterations: int = 0
 
+    def take_factorization(self) -> Factorization | None:
+        """The kept factorization, handed over: the result no longer refers to it."""
+        fact, self.factorization = self.factorization, None
+        return fact
+
 
 class _Increment:
     """One load increment: Newton iterations from a converged state to given targets."""
@@ -459,6 +464,8 @@ def solve_equilibrium(
         Already assembled at ``u_start`` (saves one assembly when solves follow each other).
     factorization : Factorization, optional
         From a previous result; reused (modified Newton) if the constrained dofs are the same.
+        Pass it without keeping another reference (see :meth:`EquilibriumResult.
+        take_factorization`), so that it is freed before a refactorization computes the next.
 
     Raises
     ------
@@ -478,6 +485,10 @@ def solve_equilibrium(
     if constraints.nodes.size and (constraints.nodes.min() < 0 or constraints.nodes.max() >= n):
         raise ValueError(f"constrained node indices must lie in 0..{n - 1}")
     inc = _Increment(assembler, constraints, opt, factorization)
+    # the increment owns the kept factorization now: without this reference it is freed as
+    # soon as the increment refactors, before the next factor is computed (two factors of a
+    # large mesh need not fit at once)
+    del factorization
     v_end = constraints.prescribed_values()
     v0 = inc.local(u)[inc.pd]
     t, dt = 0.0, min(max(initial_increment, 1e-6), 1.0)
