@@ -464,8 +464,9 @@ def solve_equilibrium(
         Already assembled at ``u_start`` (saves one assembly when solves follow each other).
     factorization : Factorization, optional
         From a previous result; reused (modified Newton) if the constrained dofs are the same.
-        Pass it without keeping another reference (see :meth:`EquilibriumResult.
-        take_factorization`), so that it is freed before a refactorization computes the next.
+        Pass it without keeping another reference (see
+        :meth:`EquilibriumResult.take_factorization`), so that it is freed before a
+        refactorization computes the next.
 
     Raises
     ------
