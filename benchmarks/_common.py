@@ -107,6 +107,16 @@ print(json.dumps({"runs": runs, "peak_rss_mib": hwm / 1024.0, "import_s": t_impo
 """
 
 
+def power_law_fit(x: list[float], y: list[float]) -> tuple[float, float] | None:
+    """Least-squares ``y = c x^p`` in log-log: (c, p), or None for fewer than two points."""
+    import numpy as np
+
+    if len(x) < 2:
+        return None
+    p, log_c = np.polyfit(np.log(x), np.log(y), 1)
+    return float(np.exp(log_c)), float(p)
+
+
 def log(msg: str) -> None:
     """Progress to stderr."""
     print(msg, file=sys.stderr, flush=True)

@@ -18,8 +18,7 @@ import json
 import subprocess
 import sys
 
-import numpy as np
-from _common import child_env, log, machine, write_results
+from _common import child_env, log, machine, power_law_fit, write_results
 
 _CHILD = r"""
 import json, sys
@@ -62,14 +61,6 @@ print(json.dumps({"nodes": int(run.n), "elements": int(run.tets.shape[0]),
                   "after_assembly_mib": after_assembly, "after_factor_mib": after_factor,
                   "factor_mib": factor_mib}))
 """
-
-
-def fit(x: list[float], y: list[float]) -> tuple[float, float] | None:
-    """Least-squares ``y = c x^p``: (c, p)."""
-    if len(x) < 2:
-        return None
-    p, logc = np.polyfit(np.log(x), np.log(y), 1)
-    return float(np.exp(logc)), float(p)
 
 
 def main() -> None:
@@ -121,9 +112,14 @@ def main() -> None:
     md += ["", "| solver | precision | factor MiB = c unknowns^p: c | p |", "|---|---|---|---|"]
     for solver in args.solvers.split(","):
         for single in (False, True):
-            sel = [r for r in rows if r["solver"] == solver and r["single"] == single]
-            big = [r for r in sel if r["unknowns"] >= 5000]
-            f = fit([r["unknowns"] for r in big], [max(r["factor_mib"], 1e-3) for r in big])
+            big = [
+                r
+                for r in rows
+                if r["solver"] == solver and r["single"] == single and r["unknowns"] >= 5000
+            ]
+            f = power_law_fit(
+                [r["unknowns"] for r in big], [max(r["factor_mib"], 1e-3) for r in big]
+            )
             if f is not None:
                 fits[f"{solver}-{'single' if single else 'double'}"] = f
                 md.append(

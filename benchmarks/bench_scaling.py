@@ -17,7 +17,7 @@ import statistics
 import time
 
 import numpy as np
-from _common import RESULTS, log, machine, write_results
+from _common import RESULTS, log, machine, power_law_fit, write_results
 from bench_fem import build_case, smooth_state
 from threadpoolctl import threadpool_limits
 
@@ -37,9 +37,9 @@ def timed(fn, repeats: int) -> float:
 
 
 def fit(dofs: list[int], secs: list[float]) -> float | None:
-    if len(dofs) < 2:
-        return None
-    return float(np.polyfit(np.log(dofs), np.log(secs), 1)[0])
+    """The exponent p of ``secs = c dofs^p``."""
+    f = power_law_fit(dofs, secs)
+    return None if f is None else f[1]
 
 
 def main() -> None:

@@ -261,21 +261,17 @@ class ScipySolver:
                 raise singular_error() from exc
         lu_ = lu
 
-        if perm is None:
-            if single:
-
-                def solve(b: Array) -> Array:
-                    return lu_.solve(np.asarray(b, dtype=np.float32)).astype(np.float64)
-
-            else:
-                solve = lu_.solve
+        if perm is None and not single:
+            solve: Solve = lu_.solve
         else:
-            inverse = np.empty_like(perm)
-            inverse[perm] = np.arange(n)
+            inverse = None
+            if perm is not None:
+                inverse = np.empty_like(perm)
+                inverse[perm] = np.arange(n)
 
             def solve(b: Array) -> Array:
-                x = lu_.solve(np.ascontiguousarray(b[perm], dtype=dtype))
-                return x[inverse].astype(np.float64, copy=False)
+                x = lu_.solve(np.ascontiguousarray(b if perm is None else b[perm], dtype=dtype))
+                return (x if inverse is None else x[inverse]).astype(np.float64, copy=False)
 
         def inertia() -> int | None:
             # symmetric mode: A_p = L U with U = D L^T and equal row and column permutations,
@@ -332,9 +328,7 @@ class AutoSolver:
     def factorize(self, matrix: sp.spmatrix, single: bool = False) -> Solve:
         """Factor with the chosen solver (``single``: in single precision, if it can)."""
         chosen = self.chosen()
-        if single and supports_single_precision(chosen):
-            return chosen.factorize(matrix, single=True)  # type: ignore[call-arg]
-        return chosen.factorize(matrix)
+        return _factor(chosen, matrix, single and supports_single_precision(chosen))
 
     @property
     def single_precision(self) -> bool:

@@ -124,6 +124,11 @@ class Factorization:
     solve: object
     K_fp: sp.csr_matrix
 
+    @property
+    def single(self) -> bool:
+        """Factored in single precision: a preconditioner, not a direct solver."""
+        return bool(getattr(self.solve, "single", False))
+
 
 @dataclass
 class EquilibriumResult:
@@ -192,7 +197,7 @@ class _Increment:
         self.krylov_iterations = 0
         self.stale = False  # the kept factorization needed many GMRES iterations last time
         self.krylov = options.krylov and self.free.size >= options.krylov_min_dofs
-        if self.fact is not None and not self.krylov and getattr(self.fact.solve, "single", False):
+        if self.fact is not None and not self.krylov and self.fact.single:
             self.fact = None  # a single-precision preconditioner cannot be a direct solver
         # the linear solver factors condensed tangents in their mixed form: ask the assembler
         # for tangents with the coupling unsummed (needleplan.fem.condensed)
@@ -306,7 +311,7 @@ class _Increment:
                     cache = (f_int, self.refactor(u, K, single))
                     self.stale = False
                     assert self.fact is not None
-                    if getattr(self.fact.solve, "single", False):
+                    if self.fact.single:
                         # a single-precision factor is a preconditioner: the step from GMRES
                         K = cache[1]
                         d_loc = self._krylov_step(K, r_f, gap, tol / max(rnorm, 1e-300))
