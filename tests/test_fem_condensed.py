@@ -17,7 +17,7 @@ from needleplan.fem.condensed import (
     tangent_operator,
 )
 from needleplan.fem.constraints import NodalConstraints
-from needleplan.fem.linsolve import FunctionSolver, ScipySolver, factorize_free
+from needleplan.fem.linsolve import FunctionSolver, PatternMemory, ScipySolver, factorize_free
 from needleplan.fem.materials import NeoHookean
 from needleplan.fem.memo import LastEvaluation
 from needleplan.fem.newton import NewtonOptions, solve_equilibrium
@@ -26,11 +26,6 @@ from needleplan.fem.pardiso import PardisoSolver, pardiso_available
 from needleplan.mesh.phantom import box_with_ellipsoid
 
 needs_pardiso = pytest.mark.skipif(not pardiso_available(), reason="pypardiso not installed")
-
-
-@pytest.fixture(autouse=True)
-def _fresh_patterns(monkeypatch):
-    monkeypatch.setattr(linsolve, "_EVER_FREE", type(linsolve._EVER_FREE)())
 
 
 @pytest.fixture(scope="module")
@@ -157,7 +152,7 @@ def test_the_mixed_factor_solves_the_condensed_block_and_knows_its_inertia(
     free = np.flatnonzero(np.repeat(mesh.nodes[:, 2] > 1e-9, 3))  # bottom held
     b = rng.standard_normal((free.size, 2))
     dense = K.toarray()[np.ix_(free, free)]
-    f = factorize_free(solver, K, free, parts)
+    f = factorize_free(solver, K, free, parts, memory=PatternMemory())
     assert isinstance(f, linsolve._SchurFactor)
     x = f(b)
     assert np.linalg.norm(dense @ x - b) <= 1e-9 * np.linalg.norm(b)

@@ -86,13 +86,12 @@ def test_single_precision_factors_solve_to_float32_accuracy(solver, rng):
         assert not solver.factorize(A).single
 
 
-def test_single_precision_through_the_free_block_and_the_mixed_form(rng, monkeypatch):
+def test_single_precision_through_the_free_block_and_the_mixed_form(rng):
     """``factorize_free(single=True)``: float32 through the pinned block and the Schur factor
     of the mixed form; a solver without single precision gives its double factor."""
     from needleplan.fem.condensed import CondensedParts
-    from needleplan.fem.linsolve import factorize_free, supports_single_precision
+    from needleplan.fem.linsolve import PatternMemory, factorize_free, supports_single_precision
 
-    monkeypatch.setattr(linsolve, "_EVER_FREE", type(linsolve._EVER_FREE)())
     Lm = laplacian_3d(5, 0.0)
     n = Lm.shape[0]
     C = sp.random(10, n, density=0.05, random_state=3, format="csr")
@@ -106,7 +105,7 @@ def test_single_precision_through_the_free_block_and_the_mixed_form(rng, monkeyp
     dense = linsolve.FunctionSolver(lambda m: np.linalg.inv(m.toarray()).__matmul__)
     assert not supports_single_precision(dense) and supports_single_precision("scipy")
     for solver, single in ((ScipySolver("mmd"), True), ("scipy", True), (dense, False)):
-        f = factorize_free(solver, K, free, parts, single=True)
+        f = factorize_free(solver, K, free, parts, single=True, memory=PatternMemory())
         assert bool(getattr(f, "single", False)) == single
         err = np.abs(f(b) - exact).max() / np.abs(exact).max()
         assert err < (1e-4 if single else 1e-10)
@@ -257,10 +256,8 @@ def test_missing_pypardiso_gives_a_clear_message(monkeypatch):
     [ScipySolver("rcm"), "scipy", pytest.param("pardiso", marks=needs_pardiso), "dense"],
     ids=str,
 )
-def test_free_block_through_the_pinned_whole_matrix(solver, rng, monkeypatch):
-    from needleplan.fem.linsolve import factorize_free, pattern_key, pinned_matrix
-
-    monkeypatch.setattr(linsolve, "_EVER_FREE", type(linsolve._EVER_FREE)())
+def test_free_block_through_the_pinned_whole_matrix(solver, rng):
+    from needleplan.fem.linsolve import PatternMemory, factorize_free, pattern_key, pinned_matrix
 
     if solver == "dense":
         solver = linsolve.FunctionSolver(lambda m: np.linalg.inv(m.toarray()).__matmul__)
@@ -268,7 +265,7 @@ def test_free_block_through_the_pinned_whole_matrix(solver, rng, monkeypatch):
     free = np.sort(rng.choice(A.shape[0], 90, replace=False))
     block = A.toarray()[np.ix_(free, free)]
     b = rng.standard_normal((free.size, 2))
-    f = factorize_free(solver, A, free)
+    f = factorize_free(solver, A, free, memory=PatternMemory())
     np.testing.assert_allclose(f(b), np.linalg.solve(block, b), atol=1e-9)
     neg = getattr(f, "negative_eigenvalues", None)
     if neg is not None:
@@ -280,24 +277,86 @@ def test_free_block_through_the_pinned_whole_matrix(solver, rng, monkeypatch):
     B[0, 1] = B[1, 0] = 0.0
     B = B.tocsr()
     B.eliminate_zeros()
-    keys = {pattern_key(pinned_matrix(M, fr)) for M, fr in ((A, free), (A, other), (B, free))}
-    assert len(keys) == 1
+    mem = PatternMemory()
+    pairs = ((A, free), (A, other), (B, free))
+    keys = {pattern_key(pinned_matrix(M, fr, mem)) for M, fr in pairs}
+    assert len(keys) == 1 and mem.growths == 1
+    # without a memory, the pattern is the matrix's own
+    assert pattern_key(pinned_matrix(B, free)) != pattern_key(pinned_matrix(A, free))
+
+
+def test_a_pattern_memory_keeps_the_union_of_the_patterns_and_each_matrix_values(rng):
+    from needleplan.fem.linsolve import PatternMemory
+
+    def entries(M):
+        M = M.tocoo()
+        return set(zip(M.row.tolist(), M.col.tolist(), strict=True))
+
+    A = laplacian_3d(4, 1.0)
+    B = A.tolil()
+    B[0, 1] = B[1, 0] = 0.0  # dropped below
+    B[0, 40] = B[40, 0] = -0.5  # new entries
+    B = B.tocsr()
+    B.eliminate_zeros()
+    c = B.tocoo()  # and two explicit zeros
+    B = sp.csr_matrix(
+        (np.r_[c.data, 0.0, 0.0], (np.r_[c.row, 2, 50], np.r_[c.col, 50, 2])), shape=A.shape
+    )
+    assert (2, 50) in entries(B)
+    mem = PatternMemory()
+    first = mem.on_reference_pattern(A.copy())
+    assert entries(first) == entries(A) and mem.growths == 1
+    second = mem.on_reference_pattern(B.copy())
+    union = entries(A) | entries(B) | {(2, 50), (50, 2)}
+    assert entries(second) == union and mem.growths == 2
+    np.testing.assert_array_equal(second.toarray(), B.toarray())
+    third = mem.on_reference_pattern(A.copy())  # within the union: no growth
+    assert entries(third) == union and mem.growths == 2
+    np.testing.assert_array_equal(third.toarray(), A.toarray())
+    assert second.has_canonical_format and third.has_canonical_format
+
+
+def test_auto_hands_its_solver_every_free_block_on_one_pattern(rng):
+    """``"auto"`` (the default) reuses analyses as the solver it resolves to: every free set
+    reaches that solver as the pinned whole matrix, one pattern (before, AutoSolver hid the
+    chosen solver's ``pattern_reuse`` and every needle step's free set was analysed anew)."""
+    from needleplan.fem.linsolve import PatternMemory, factorize_free, pattern_key, reuses_patterns
+
+    seen = []
+
+    class Spy(ScipySolver):
+        def factorize(self, matrix, single=False):
+            seen.append(pattern_key(sp.csr_matrix(matrix)))
+            return super().factorize(matrix, single)
+
+    auto = AutoSolver()
+    auto._chosen = Spy("rcm")
+    assert reuses_patterns(auto) and reuses_patterns("auto")
+    A = laplacian_3d(5, 2.2)
+    free_sets = [np.arange(3, A.shape[0])]  # dofs 0-2 held (a support), then the needle's
+    free_sets += [np.sort(rng.choice(free_sets[0], k, replace=False)) for k in (90, 70)]
+    mem = PatternMemory()
+    for free in free_sets:
+        b = rng.standard_normal(free.size)
+        x = factorize_free(auto, A, free, memory=mem)(b)
+        np.testing.assert_allclose(x, np.linalg.solve(A.toarray()[np.ix_(free, free)], b))
+    assert len(seen) == 3 and len(set(seen)) == 1
 
 
 @needs_pardiso
-def test_dropped_free_block_factor_is_released_at_once(monkeypatch, rng):
-    from needleplan.fem.linsolve import factorize_free
+def test_dropped_free_block_factor_is_released_at_once(rng):
+    from needleplan.fem.linsolve import PatternMemory, factorize_free
 
-    monkeypatch.setattr(linsolve, "_EVER_FREE", type(linsolve._EVER_FREE)())
+    mem = PatternMemory()
     s = PardisoSolver(keep_idle=1)
     A = laplacian_3d(4)
-    f = factorize_free(s, A, np.arange(3, 64))  # dofs 0-2 held, like a support
+    f = factorize_free(s, A, np.arange(3, 64), memory=mem)  # dofs 0-2 held, like a support
     assert not s._idle
     del f  # no gc.collect(): no reference cycle keeps the MKL factor alive
     assert len(s._idle) == 1 and not s._idle[0].factored
     # another free set within the first (the needle holds more dofs): same pattern
     free = np.arange(20, 64)
-    f = factorize_free(s, 2.0 * A, free)
+    f = factorize_free(s, 2.0 * A, free, memory=mem)
     assert s.analyses == 1 and s.factorizations == 2
     b = rng.standard_normal(free.size)
     np.testing.assert_allclose(f(b), np.linalg.solve(2.0 * A.toarray()[20:, 20:], b), atol=1e-10)

@@ -277,3 +277,50 @@ def test_a_kept_factorization_is_freed_before_the_next_is_computed(model, extra)
     assert len(alive_at_factorization) >= 2  # a refactorization with an older factor kept
     assert max(alive_at_factorization) == 0
     assert result.steps[-1].depth_mm == pytest.approx(20.0)
+
+
+def test_an_insertion_factors_on_few_patterns_and_depends_on_its_inputs_only():
+    """One pattern memory per run: the factorizations of an insertion reach the solver on a
+    few sparsity patterns (so a solver analyses a few times, not at every factorization), the
+    answer is that of factoring each extracted block to solver tolerance, and a second run in
+    the same process gives the same numbers bit for bit (a run does not inherit the patterns
+    of the runs before it)."""
+    import scipy.sparse as sp
+
+    import needleplan as npl
+    from needleplan.fem.linsolve import (
+        FunctionSolver,
+        ScipySolver,
+        pattern_key,
+        register_linear_solver,
+    )
+    from needleplan.scenario import load_scenario
+
+    keys: list[bytes] = []
+
+    class Recording(ScipySolver):
+        def factorize(self, matrix, single=False):
+            keys.append(pattern_key(sp.csr_matrix(matrix)))
+            return super().factorize(matrix, single)
+
+    plain: list[bytes] = []
+
+    def extracted(matrix):  # no pattern reuse: every free block factored as it comes
+        plain.append(pattern_key(sp.csr_matrix(matrix)))
+        return ScipySolver("rcm").factorize(matrix)
+
+    register_linear_solver("test-recording", Recording("rcm", mixed_form=True))
+    register_linear_solver("test-extracted", FunctionSolver(extracted))
+    base = ["mesh.preset=paper", "needle.depth_mm=30"]
+    runs = [
+        npl.simulate(load_scenario(None, [*base, f"simulation.linear_solver='{name}'"]))[0]
+        for name in ("test-recording", "test-recording", "test-extracted")
+    ]
+    per_run = len(keys) // 2
+    assert per_run >= 8
+    # measured: 8 patterns for 14 factorizations (and for 23 on the whole depth); every
+    # extracted block has a pattern of its own
+    assert len(set(keys[:per_run])) <= 0.6 * per_run < len(set(plain))
+    assert keys[:per_run] == keys[per_run:]  # the second run starts afresh
+    np.testing.assert_array_equal(runs[0].displacement, runs[1].displacement)
+    np.testing.assert_allclose(runs[0].targets_final, runs[2].targets_final, atol=1e-6)

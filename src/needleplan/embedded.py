@@ -295,6 +295,7 @@ class EmbeddedInsertion(RunState):
                 f_start=self.f,
                 options=st.newton,
                 factorization=self.take_factorization(),
+                patterns=self.patterns,
             )
             self.factorization = eq.take_factorization()
             newton_its += eq.iterations

@@ -25,6 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from needleplan.errors import InsertionError, MeshError, SolverError, as_index_array
 from needleplan.fem.constraints import NodalConstraints
+from needleplan.fem.linsolve import PatternMemory
 from needleplan.fem.materials import Material
 from needleplan.fem.newton import NewtonOptions, solve_equilibrium
 from needleplan.fem.nodal_volume import ELEMENTS, make_assembler
@@ -272,6 +273,7 @@ class RunState:
         self.punctured = False
         self.puncture_depth: float | None = None
         self.factorization: Any = None  # reduced tangent factorization, reused between solves
+        self.patterns = PatternMemory()  # this run's sparsity patterns (a few analyses per run)
 
     def take_factorization(self) -> Any:
         """The kept factorization, handed over to the next solve.
@@ -412,6 +414,7 @@ class _Insertion(RunState):
                 options=st.newton,
                 start_state=self.cache,
                 factorization=self.take_factorization(),
+                patterns=self.patterns,
             )
             self.cache = (eq.internal_force.reshape(-1), eq.tangent)
             self.factorization = eq.take_factorization()

@@ -336,6 +336,15 @@ class AutoSolver:
         return supports_single_precision(self.chosen())
 
     @property
+    def pattern_reuse(self) -> bool:
+        """Whether the chosen solver keeps an analysis per sparsity pattern.
+
+        :func:`factorize_free` then hands it every free block on one pattern (the pinned
+        whole matrix), so that one analysis serves a whole insertion.
+        """
+        return reuses_patterns(self.chosen())
+
+    @property
     def prefers_mixed_form(self) -> bool:
         """Whether the chosen solver factors condensed tangents in their mixed form."""
         return prefers_mixed_form(self.chosen())
@@ -390,64 +399,92 @@ def factorize(solver: str | LinearSolver, matrix: sp.spmatrix) -> Solve:
     return get_linear_solver(solver).factorize(matrix)
 
 
-_REFERENCE: OrderedDict[tuple[int, int], sp.csr_matrix] = OrderedDict()
+class PatternMemory:
+    """What :func:`factorize_free` remembers from one simulation's earlier factorizations.
 
+    - per matrix size, the dofs free so far (those never free, the supports, are left out of
+      the factored block; the others stay in it, pinned when not free this time);
+    - per block shape, a reference pattern: the union of the patterns seen (explicit zeros
+      added where a matrix lacks an entry).
 
-def _on_reference_pattern(A: sp.csr_matrix) -> sp.csr_matrix:
-    """A stored on the union of the patterns seen for its shape (explicit zeros added).
+    Every block then reaches the solver on one pattern that changes only when it grows, so a
+    solver that keeps an analysis per pattern (:func:`reuses_patterns`) analyses a handful of
+    times per insertion instead of at every factorization: sparse products drop entries that
+    cancel to zero, the needle's constrained set changes at almost every step, and the embedded
+    needle's coupling reaches new node pairs as it advances.
 
-    Sparse products drop entries that cancel to exactly zero, so the "same" tangent can come
-    with slightly different patterns; storing it on a fixed superset keeps one analysis valid.
+    One memory per simulation (the insertion's run state makes one): a simulation's numbers
+    then depend on its inputs only, not on what the process solved before. The patterns change
+    only the solver's orderings, so the results of different memories agree to round-off.
     """
-    A.sum_duplicates()  # also sorts the indices
-    ref = _REFERENCE.get(A.shape)
-    if ref is not None:
-        _REFERENCE.move_to_end(A.shape)
+
+    #: sizes and shapes remembered (the oldest are forgotten)
+    keep = 4
+
+    def __init__(self) -> None:
+        self.ever_free: OrderedDict[int, NDArray[np.bool_]] = OrderedDict()
+        self.reference: OrderedDict[tuple[int, int], sp.csr_matrix] = OrderedDict()
+        self.growths = 0  # times a reference pattern grew (or was made)
+
+    def __repr__(self) -> str:
+        return f"PatternMemory(sizes={list(self.ever_free)}, growths={self.growths})"
+
+    def free_so_far(self, n: int, free: NDArray[np.int64]) -> NDArray[np.bool_]:
+        """(n,) mask of the dofs free in any factorization of size n so far, ``free`` included."""
+        ever = self.ever_free.get(n)
+        if ever is None or not np.all(ever[free]):
+            ever = np.zeros(n, dtype=bool) if ever is None else ever.copy()
+            ever[free] = True
+            self.ever_free[n] = ever
+            while len(self.ever_free) > self.keep:
+                self.ever_free.popitem(last=False)
+        return ever
+
+    def on_reference_pattern(self, A: sp.csr_matrix) -> sp.csr_matrix:
+        """A stored on the union of the patterns seen for its shape (explicit zeros added).
+
+        ``A`` is modified (duplicates summed, indices sorted) and may be returned itself.
+        """
+        A.sum_duplicates()  # also sorts the indices
+        ref = self.reference.get(A.shape)
+        if ref is None:
+            self.reference[A.shape] = sp.csr_matrix(
+                (np.zeros(A.nnz), A.indices.copy(), A.indptr.copy()), shape=A.shape
+            )
+            self.growths += 1
+            while len(self.reference) > self.keep:
+                self.reference.popitem(last=False)
+            return A
+        self.reference.move_to_end(A.shape)
         if np.array_equal(ref.indptr, A.indptr) and np.array_equal(ref.indices, A.indices):
             return A
-        n = A.shape[1]
-        rows = np.repeat(np.arange(A.shape[0], dtype=np.int64), np.diff(A.indptr))
-        keys = rows * n + A.indices
-        ref_rows = np.repeat(np.arange(A.shape[0], dtype=np.int64), np.diff(ref.indptr))
-        ref_keys = ref_rows * n + ref.indices
-        pos = np.searchsorted(ref_keys, keys)
-        inside = pos < ref_keys.size
-        inside[inside] = ref_keys[pos[inside]] == keys[inside]
-        if not np.all(inside):  # grow the reference to the union
-            union = np.union1d(ref_keys, keys)
-            counts = np.bincount(union // n, minlength=A.shape[0])
-            ref = sp.csr_matrix(
-                (
-                    np.zeros(union.size),
-                    (union % n).astype(A.indices.dtype),
-                    np.r_[0, np.cumsum(counts)].astype(A.indptr.dtype),
-                ),
-                shape=A.shape,
+        # The union of the two patterns, with A's values on it, by one sparse sum in C: an
+        # imaginary unit on every stored entry of both keeps entries that cancel (or an explicit
+        # zero of A) from being dropped; the real part is A's value, or 0 off its pattern.
+        R = sp.csr_matrix((np.full(ref.nnz, 1j), ref.indices, ref.indptr), shape=A.shape)
+        S = sp.csr_matrix((A.data + 1j, A.indices, A.indptr), shape=A.shape) + R
+        if S.nnz != ref.nnz:  # the reference grows to the union
+            self.reference[A.shape] = sp.csr_matrix(
+                (np.zeros(S.nnz), S.indices.copy(), S.indptr.copy()), shape=A.shape
             )
-            _REFERENCE[A.shape] = ref
-            ref_keys = union
-            pos = np.searchsorted(ref_keys, keys)
-        data = np.zeros(ref.indices.size)
-        data[pos] = A.data
-        return sp.csr_matrix((data, ref.indices.copy(), ref.indptr.copy()), shape=A.shape)
-    _REFERENCE[A.shape] = sp.csr_matrix(
-        (np.zeros(A.nnz), A.indices.copy(), A.indptr.copy()), shape=A.shape
-    )
-    while len(_REFERENCE) > 4:
-        _REFERENCE.popitem(last=False)
-    return A
+            self.growths += 1
+        return sp.csr_matrix((S.data.real.copy(), S.indices, S.indptr), shape=A.shape)
 
 
-def pinned_matrix(matrix: sp.spmatrix, free: NDArray[np.int64]) -> sp.csr_matrix | None:
+def pinned_matrix(
+    matrix: sp.spmatrix, free: NDArray[np.int64], memory: PatternMemory | None = None
+) -> sp.csr_matrix | None:
     """``matrix`` with the rows and columns outside ``free`` zeroed and a unit diagonal there.
 
     The sparsity pattern (the stored entries) is the whole matrix's, whatever ``free`` is, so
     an analysis of it serves every set of free dofs; the values of the free block are those of
     ``matrix[free][:, free]``, and the pinned dofs decouple (their diagonal is the mean absolute
     diagonal of the free block: positive, so the inertia is that of the free block). None when a
-    pinned dof has no stored diagonal entry.
+    pinned dof has no stored diagonal entry. With a ``memory``, the pattern is its reference
+    pattern for this shape (:meth:`PatternMemory.on_reference_pattern`).
     """
-    A = _on_reference_pattern(sp.csr_matrix(matrix, dtype=np.float64, copy=True))
+    A = sp.csr_matrix(matrix, dtype=np.float64, copy=True)
+    A = A if memory is None else memory.on_reference_pattern(A)
     n = A.shape[0]
     pinned = np.ones(n, dtype=bool)
     pinned[free] = False
@@ -491,6 +528,11 @@ def supports_single_precision(solver: str | LinearSolver) -> bool:
     return bool(getattr(get_linear_solver(solver), "single_precision", False))
 
 
+def reuses_patterns(solver: str | LinearSolver) -> bool:
+    """Whether ``solver`` keeps an analysis per sparsity pattern (``pattern_reuse`` says)."""
+    return bool(getattr(get_linear_solver(solver), "pattern_reuse", False))
+
+
 def prefers_mixed_form(solver: str | LinearSolver) -> bool:
     """Whether ``solver`` factors tangents with condensed parts in their mixed form.
 
@@ -507,14 +549,16 @@ def factorize_free(
     free: NDArray[np.int64],
     parts: CondensedParts | None = None,
     single: bool = False,
+    memory: PatternMemory | None = None,
 ) -> Solve:
     """Factor the block ``matrix[free][:, free]`` (a tangent reduced to its free dofs).
 
-    Solvers that keep a per-pattern analysis (:class:`ScipySolver`, Pardiso) factor instead the
-    block of every dof that has been free so far (per matrix size, in this process) with the
-    dofs not free this time pinned (:func:`pinned_matrix`): its pattern does not change when
-    the needle's constrained set does, so one analysis serves a whole simulation. Other solvers
-    get the extracted block.
+    With a ``memory`` (:class:`PatternMemory`, one per simulation), solvers that keep a
+    per-pattern analysis (:func:`reuses_patterns`: :class:`ScipySolver`, Pardiso, ``"auto"``)
+    factor instead the block of every dof that has been free so far with the dofs not free this
+    time pinned (:func:`pinned_matrix`), on the memory's reference pattern: it does not change
+    when the needle's constrained set does, so a few analyses serve a whole simulation. Other
+    solvers, and every solver without a memory, get the extracted block.
 
     ``parts`` (optional) are the condensed parts of ``matrix``
     (:class:`~needleplan.fem.condensed.CondensedParts`, ``matrix = local + C^T diag(w) C``):
@@ -525,9 +569,8 @@ def factorize_free(
     (:func:`supports_single_precision`; else in double): a preconditioner's factor, accurate to
     about 1e-5 relative (the result's ``single`` attribute says which it is).
 
-    The pattern kept per matrix size depends on what this process factored before, so results
-    are bitwise reproducible for the same sequence of solves in a process and agree otherwise
-    to solver round-off (1e-14 mm on the default insertion).
+    The patterns depend on what was factored with the same memory before, so the results
+    depend on the memory's history at round-off level only (the solver's ordering).
     """
     s = get_linear_solver(solver)
     free = np.asarray(free, dtype=np.int64)
@@ -535,9 +578,10 @@ def factorize_free(
     if parts is not None and prefers_mixed_form(s):
         n = parts.local.shape[0]
         g = parts.weights.size
-        inner = _factorize_block(s, parts.mixed_matrix(), np.r_[free, n + np.arange(g)], single)
+        free_mixed = np.r_[free, n + np.arange(g)]
+        inner = _factorize_block(s, parts.mixed_matrix(), free_mixed, single, memory)
         return _SchurFactor(inner, free.size, g)
-    return _factorize_block(s, sp.csr_matrix(matrix), free, single)
+    return _factorize_block(s, sp.csr_matrix(matrix), free, single, memory)
 
 
 def _factor(s: LinearSolver, A: sp.spmatrix, single: bool) -> Solve:
@@ -545,23 +589,20 @@ def _factor(s: LinearSolver, A: sp.spmatrix, single: bool) -> Solve:
 
 
 def _factorize_block(
-    s: LinearSolver, M: sp.csr_matrix, free: NDArray[np.int64], single: bool = False
+    s: LinearSolver,
+    M: sp.csr_matrix,
+    free: NDArray[np.int64],
+    single: bool = False,
+    memory: PatternMemory | None = None,
 ) -> Solve:
-    if getattr(s, "pattern_reuse", False) and free.size < M.shape[0]:
+    if memory is not None and reuses_patterns(s):
         # Dofs never free so far (the supports) are left out altogether: pinning them would
         # only add fill. The others stay in the pattern, pinned when not free this time.
         n = M.shape[0]
-        ever = _EVER_FREE.get(n)
-        if ever is None or not np.all(ever[free]):
-            ever = np.zeros(n, dtype=bool) if ever is None else ever.copy()
-            ever[free] = True
-            _EVER_FREE[n] = ever
-            while len(_EVER_FREE) > 4:
-                _EVER_FREE.popitem(last=False)
-        keep = np.flatnonzero(ever)
+        keep = np.flatnonzero(memory.free_so_far(n, free))
         sub = M[keep][:, keep] if keep.size < n else M
         inner_free = np.searchsorted(keep, free)
-        A = pinned_matrix(sub, inner_free)
+        A = pinned_matrix(sub, inner_free, memory)
         if A is not None:
             return _FreeBlockFactor(_factor(s, A, single), keep.size, inner_free)
     return _factor(s, M[free][:, free], single)
@@ -591,9 +632,6 @@ class _SchurFactor(Factor):
             inertia if isinstance(inner, Factor) else None,
             single=bool(getattr(inner, "single", False)),
         )
-
-
-_EVER_FREE: OrderedDict[int, NDArray[np.bool_]] = OrderedDict()
 
 
 def _register_builtins() -> None:

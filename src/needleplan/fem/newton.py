@@ -31,7 +31,12 @@ from needleplan.fem.condensed import (
     tangent_operator,
 )
 from needleplan.fem.constraints import NodalConstraints
-from needleplan.fem.linsolve import LinearSolver, factorize_free, prefers_mixed_form
+from needleplan.fem.linsolve import (
+    LinearSolver,
+    PatternMemory,
+    factorize_free,
+    prefers_mixed_form,
+)
 
 Array = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -176,8 +181,10 @@ class _Increment:
         constraints: NodalConstraints,
         options: NewtonOptions,
         factorization: Factorization | None = None,
+        patterns: PatternMemory | None = None,
     ) -> None:
         self.asm = assembler
+        self.patterns = PatternMemory() if patterns is None else patterns
         self.c = constraints
         self.opt = options
         n_dofs = assembler.n_dofs
@@ -238,7 +245,9 @@ class _Increment:
         self.fact = None  # free the old factorization before computing the next
         solve = None
         if self.free.size:
-            solve = factorize_free(self.opt.linear_solver, K_loc, self.free, parts, single)
+            solve = factorize_free(
+                self.opt.linear_solver, K_loc, self.free, parts, single, self.patterns
+            )
         self.fact = Factorization(self.key, solve, K_fp)
         self.factorizations += 1
         return K
@@ -448,6 +457,7 @@ def solve_equilibrium(
     initial_increment: float = 1.0,
     start_state: tuple[Array, sp.csr_matrix | None] | None = None,
     factorization: Factorization | None = None,
+    patterns: PatternMemory | None = None,
 ) -> EquilibriumResult:
     """Equilibrium under prescribed components and dead loads, stepping the load as needed.
 
@@ -472,6 +482,11 @@ def solve_equilibrium(
         Pass it without keeping another reference (see
         :meth:`EquilibriumResult.take_factorization`), so that it is freed before a
         refactorization computes the next.
+    patterns : PatternMemory, optional
+        The sparsity patterns factored so far in this simulation
+        (:func:`~needleplan.fem.linsolve.factorize_free`): pass the same memory to the solves
+        of one simulation, so that their factorizations share a few analyses. Default: a new
+        memory for this solve.
 
     Raises
     ------
@@ -490,7 +505,7 @@ def solve_equilibrium(
         raise ValueError("forces and start displacements must be finite")
     if constraints.nodes.size and (constraints.nodes.min() < 0 or constraints.nodes.max() >= n):
         raise ValueError(f"constrained node indices must lie in 0..{n - 1}")
-    inc = _Increment(assembler, constraints, opt, factorization)
+    inc = _Increment(assembler, constraints, opt, factorization, patterns)
     # the increment owns the kept factorization now: without this reference it is freed as
     # soon as the increment refactors, before the next factor is computed (two factors of a
     # large mesh need not fit at once)
