@@ -2,9 +2,11 @@
 
 Each revision's ``src`` is exported with ``git archive`` (``HEAD`` = the working tree's
 ``src``) and timed in a fresh subprocess, ``--repeats`` insertions each, one thread.
+``--set KEY=VALUE`` (repeatable) times another scenario instead of the band mesh, e.g.
+``--set mesh.preset=paper`` for the paper's resolution.
 
-Usage: ``python benchmarks/bench_band_revisions.py [--base 5ed34b2] [--repeats 2] [--name N]``.
-Writes ``results/<N>.json`` and ``.md`` (default ``bench_band_revisions``).
+Usage: ``python benchmarks/bench_band_revisions.py [--base 5ed34b2] [--repeats 2] [--name N]
+[--set ...]``. Writes ``results/<N>.json`` and ``.md`` (default ``bench_band_revisions``).
 """
 
 from __future__ import annotations
@@ -39,13 +41,15 @@ def main() -> None:
     parser.add_argument("--base", default="5ed34b2")
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--name", default="bench_band_revisions")
+    parser.add_argument("--set", action="append", default=[], dest="overrides")
     args = parser.parse_args()
+    overrides = args.overrides or BAND
     info = machine()
     rows = []
     for rev in (args.base, "HEAD"):
         src = export_revision(rev) if rev != "HEAD" else ROOT / "src"
         log(f"{rev}: {src}")
-        spec = {"overrides": BAND, "repeats": args.repeats}
+        spec = {"overrides": overrides, "repeats": args.repeats}
         out = subprocess.run(
             [sys.executable, "-c", _CHILD, json.dumps(spec)],
             env=child_env(src),
@@ -58,8 +62,9 @@ def main() -> None:
         f"{info['date_utc']}, revision {info['revision']}, {info['cpus']} CPUs (load "
         f"{info['load_avg_1min']:.1f} at start), one thread; `python "
         f"benchmarks/bench_band_revisions.py --base {args.base} --repeats {args.repeats} "
-        f"--name {args.name}` "
-        f"({sys.executable})",
+        f"--name {args.name}"
+        + "".join(f" --set '{o}'" for o in args.overrides)
+        + f"` ({sys.executable}); scenario overrides {overrides}",
         "",
         "| revision | insertion s (each run) | Newton its | error mm |",
         "|---|---|---|---|",
