@@ -130,6 +130,20 @@ def test_limits_can_be_raised_and_lowered():
         many.check_work()
 
 
+def test_a_memory_refusal_says_when_pardiso_would_fit():
+    """50 669 nodes on the plain SuperLU path need about 21 GB (calibrated model), with Pardiso
+    about 5.7 GB: under a 10 GB cap the refusal says so; under 2 GB it does not."""
+    mesh = ["mesh.preset=uniform", "mesh.element_size_mm=2.5533"]
+    mesh.append('simulation.linear_solver="scipy"')
+    sc = load_scenario(None, [*mesh, "limits.max_memory_GB=10"])
+    with pytest.raises(WorkLimitError, match=r"needleplan\[fast\].*about 5\.7 GB") as info:
+        sc.check_work()
+    assert "about 21.0 GB" in str(info.value) and "limits.max_memory_GB = 10" in str(info.value)
+    with pytest.raises(WorkLimitError) as info:
+        load_scenario(None, [*mesh, "limits.max_memory_GB=2"]).check_work()
+    assert "needleplan[fast]" not in str(info.value)
+
+
 # ------------------------------------------------------------------ 3. small hostile files
 def test_yaml_aliases_are_refused_at_once(tmp_path):
     lol = tmp_path / "lol.yaml"
@@ -448,8 +462,38 @@ def test_memory_estimate_bounds_a_measured_insertion():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     n, m, steps, peak = json.loads(out.stdout)
-    estimate = estimate_memory_bytes(n, m, steps, keep_frames=True, element="nodal_volume_tet")
+    estimate = estimate_memory_bytes(
+        n, m, steps, keep_frames=True, element="nodal_volume_tet", solver="auto"
+    )
     assert peak <= estimate <= 3 * peak  # conservative, and not absurdly so
+
+
+def test_memory_model_follows_the_solver_and_bounds_the_published_peaks():
+    """The calibrated model (workload.MEMORY_MODEL) against peaks measured on whole insertions
+    (BENCHMARKS.md, benchmarks/results/bench_insertion_memory.md): above each, by less than 2x;
+    Pardiso's below SuperLU's; 'auto' is Pardiso's where pypardiso is installed."""
+    import importlib.util
+
+    from needleplan.workload import estimate_memory_bytes, memory_model_solver
+
+    MiB = 2.0**20
+    measured = [  # nodes, elements, element, solver, peak MiB
+        (50669, 270304, "nodal_volume_tet", "pardiso", 4329),
+        (19881, 101792, "nodal_volume_tet", "scipy", 4945),
+        (19881, 101792, "linear_tet", "pardiso", 1052),
+        (10114, 49820, "linear_tet", "scipy", 821),
+        (993, 3984, "nodal_volume_tet", "scipy", 289),
+    ]
+    for n, m, element, solver, peak in measured:
+        est = estimate_memory_bytes(n, m, element=element, solver=solver) / MiB
+        assert peak <= est <= 2 * peak, (n, element, solver, est, peak)
+    for element in ("linear_tet", "nodal_volume_tet"):
+        sizes = [estimate_memory_bytes(n, 5.0 * n, element=element) for n in (1e3, 1e4, 1e5)]
+        assert sizes == sorted(sizes)
+        assert estimate_memory_bytes(1e5, 5e5, element=element, solver="pardiso") < sizes[-1]
+    has = importlib.util.find_spec("pypardiso") is not None
+    assert memory_model_solver("auto") == ("pardiso" if has else "scipy")
+    assert memory_model_solver("my-registered-solver") == "scipy"  # the larger model
 
 
 @pytest.mark.parametrize("pts", ["[[45, 35, 30]]", "[[45, 35, 30], [45, 35, 30]]"])

@@ -552,10 +552,11 @@ class Scenario(_Model):
         from needleplan import workload
 
         lim = self.limits.limits()
+        model = {"element": self.material.element, "solver": self.simulation.linear_solver}
         if mesh is not None:
             n, m = float(mesh.n_nodes), float(mesh.n_elements)
             source = f"the mesh ({mesh.n_nodes} nodes, {mesh.n_elements} elements)"
-            workload.check_mesh_counts(n, m, lim, source, solve=solve)
+            workload.check_mesh_counts(n, m, lim, source, solve=solve, **model)
         elif isinstance(self.mesh, PhantomMesh):
             mc = self.mesh
             box = mc.band_box(self.targets.points_mm)
@@ -572,7 +573,7 @@ class Scenario(_Model):
                 f"{self.mesh.refinement:g}) with mesh.size_mm = "
                 f"{[float(f'{x:g}') for x in self.mesh.size_mm]}"
             )
-            workload.check_mesh_counts(n, m, lim, source, solve=solve)
+            workload.check_mesh_counts(n, m, lim, source, solve=solve, **model)
         else:
             workload.check_file_size(self.mesh.resolve(base_dir), lim)
             return
@@ -585,7 +586,7 @@ class Scenario(_Model):
                 len(self.targets.points_mm),
                 lim,
                 keep_frames=self.output.time_series,
-                element=self.material.element,
+                **model,
             )
 
     def with_targets(self, points_mm: ArrayLike) -> Scenario:

@@ -8,11 +8,13 @@ after reading (its file size is checked before). The caps are the fields of the 
 ``limits`` section (:class:`Limits`); a user with a bigger machine raises them there
 (``--set limits.max_nodes=5000000``).
 
-Memory model (measured on the default phantom with the default scipy solver, peak resident
-memory of an insertion, 653 to 14 924 nodes): about 150 MB of libraries, 4 kB per element for
-assembly, and ``14 n^2`` bytes for the sparse factorization's fill-in (n nodes); kept frames for
-the time series add ``56 n + 72 m`` bytes per step. The estimate is conservative for faster
-solvers.
+Memory model (calibrated: peak resident memory of whole insertions, uniform phantoms of 1 000
+to 20 000 nodes and one of 50 669, both models, both solvers; ``benchmarks/
+bench_insertion_memory.py``): ``base + e m + c N^(4/3)`` bytes for m elements and N = 3n
+displacement unknowns, with ``c`` and ``e`` by the linear solver the scenario resolves to and
+the element (:data:`MEMORY_MODEL`), then a 25 % margin. ``N^(4/3)`` is how the fill of a nested
+dissection factorization of a 3D mesh grows; the fit is within 5 % of every measured peak. Kept
+frames for the time series add ``56 n + 72 m`` bytes per step.
 """
 
 from __future__ import annotations
@@ -32,9 +34,7 @@ MAX_TARGETS = 10_000
 #: Default memory cap: this fraction of the machine's memory.
 MEMORY_FRACTION = 0.8
 
-_BASE_BYTES = 150e6
-_BYTES_PER_ELEMENT = 4.0e3
-_FILL_BYTES_PER_NODE2 = 14.0
+_BASE_BYTES = 150e6  # libraries (building a mesh)
 _MESH_BYTES_PER_NODE = 200.0
 _MESH_BYTES_PER_ELEMENT = 300.0
 #: Graded axes with at most this many cells (bound) are counted exactly by building them.
@@ -160,9 +160,33 @@ def step_count(depth_mm: float, step_mm: float) -> float:
     return max(1.0, math.ceil(ratio - 1e-9)) if math.isfinite(ratio) else math.inf
 
 
-#: Fill of the factorization relative to plain linear tets, by element: the nodal-volume tet
-#: couples two rings of neighbours (about 4x the nonzeros, 2-3x the factor's fill, measured).
-ELEMENT_FILL = {"linear_tet": 1.0, "nodal_volume_tet": 3.0}
+#: Calibrated peak-memory model of one insertion (module docstring): for (solver, element),
+#: (base bytes, bytes per element, bytes per unknown^(4/3)), fitted on whole insertions
+#: (``benchmarks/results/bench_insertion_memory.md``). The nodal-volume tet couples two rings
+#: of neighbours: more fill and a larger tangent per element.
+MEMORY_MODEL: dict[tuple[str, str], tuple[float, float, float]] = {
+    ("pardiso", "linear_tet"): (227e6, 0.0, 376.0),
+    ("scipy", "linear_tet"): (216e6, 0.0, 681.0),
+    ("pardiso", "nodal_volume_tet"): (246e6, 6972.0, 297.0),
+    ("scipy", "nodal_volume_tet"): (205e6, 8650.0, 1760.0),
+}
+#: Margin on the fitted model (a safe estimate, not a prediction).
+MEMORY_MARGIN = 1.25
+
+
+def memory_model_solver(linear_solver: str) -> str:
+    """Whose memory model applies to the linear solver named ``linear_solver``.
+
+    ``"pardiso"``, and ``"auto"`` where pypardiso is installed, follow Pardiso's; every other
+    name (``"scipy"``, solvers a user registered) SuperLU's, the larger.
+    """
+    if linear_solver == "pardiso":
+        return "pardiso"
+    if linear_solver == "auto":
+        import importlib.util
+
+        return "pardiso" if importlib.util.find_spec("pypardiso") is not None else "scipy"
+    return "scipy"
 
 
 def estimate_memory_bytes(
@@ -171,12 +195,22 @@ def estimate_memory_bytes(
     steps: float = 0.0,
     keep_frames: bool = False,
     element: str = "linear_tet",
+    solver: str = "scipy",
 ) -> float:
-    """Estimated peak memory (bytes) of one insertion (see the module docstring)."""
-    fill = ELEMENT_FILL.get(element, max(ELEMENT_FILL.values()))
-    total = (
-        _BASE_BYTES + _BYTES_PER_ELEMENT * n_elements + fill * _FILL_BYTES_PER_NODE2 * n_nodes**2
-    )
+    """Estimated peak memory (bytes) of one insertion (see the module docstring).
+
+    Parameters
+    ----------
+    n_nodes, n_elements : mesh size (floats allowed, inf for overflowing estimates)
+    steps : needle steps (with ``keep_frames``: frames kept for the time series)
+    element : ``"linear_tet"`` or ``"nodal_volume_tet"`` (others: the larger model)
+    solver : linear solver name (:func:`memory_model_solver`)
+    """
+    key = (memory_model_solver(solver), element)
+    if key not in MEMORY_MODEL:
+        key = (key[0], "nodal_volume_tet")
+    base, per_element, fill = MEMORY_MODEL[key]
+    total = MEMORY_MARGIN * (base + per_element * n_elements + fill * (3.0 * n_nodes) ** (4 / 3))
     if keep_frames:
         total += (steps + 1) * (56.0 * n_nodes + 72.0 * n_elements)
     return total
@@ -185,6 +219,23 @@ def estimate_memory_bytes(
 def estimate_mesh_bytes(n_nodes: float, n_elements: float) -> float:
     """Estimated peak memory (bytes) of building (and checking) a mesh alone."""
     return _BASE_BYTES + _MESH_BYTES_PER_NODE * n_nodes + _MESH_BYTES_PER_ELEMENT * n_elements
+
+
+def _pardiso_hint(
+    need_with_pardiso: float, solver: str, limits: Limits, kind: str = "mesh"
+) -> str:
+    """The advice to use Pardiso, when it would make the run fit the memory cap (else "").
+
+    Given when the scenario's solver follows SuperLU's memory model.
+    """
+    if memory_model_solver(solver) == "pardiso" or need_with_pardiso > limits.memory_bytes():
+        return ""
+    how = (
+        "pip install 'needleplan[fast]'"
+        if solver == "auto"
+        else "pip install 'needleplan[fast]' and simulation.linear_solver = \"auto\""
+    )
+    return f", use Pardiso ({how}: about {_gb(need_with_pardiso)} GB for this {kind})"
 
 
 def _n(x: float) -> str:
@@ -200,7 +251,14 @@ def _gb(x: float) -> str:
 
 
 def check_mesh_counts(
-    n_nodes: float, n_elements: float, limits: Limits, source: str, *, solve: bool = True
+    n_nodes: float,
+    n_elements: float,
+    limits: Limits,
+    source: str,
+    *,
+    solve: bool = True,
+    element: str = "linear_tet",
+    solver: str = "scipy",
 ) -> None:
     """Refuse a mesh of more nodes or elements than the limits, or one that will not fit memory.
 
@@ -210,6 +268,7 @@ def check_mesh_counts(
     limits : Limits
     source : what determines the counts, e.g. ``"mesh.element_size_mm = 0.3 (mesh.size_mm ...)"``
     solve : also check the memory of an insertion (not only of building the mesh)
+    element, solver : the scenario's element and linear solver (the memory model's)
     """
     fields = ("mesh",)
     if n_nodes > limits.max_nodes:
@@ -226,12 +285,19 @@ def check_mesh_counts(
             fields=fields,
             limit="max_elements",
         )
-    need = (estimate_memory_bytes if solve else estimate_mesh_bytes)(n_nodes, n_elements)
+    if solve:
+        need = estimate_memory_bytes(n_nodes, n_elements, element=element, solver=solver)
+    else:
+        need = estimate_mesh_bytes(n_nodes, n_elements)
     if need > limits.memory_bytes():
+        hint = ""
+        if solve:
+            alt = estimate_memory_bytes(n_nodes, n_elements, element=element, solver="pardiso")
+            hint = _pardiso_hint(alt, solver, limits)
         raise WorkLimitError(
             f"{source} gives {_n(n_nodes)} nodes and {_n(n_elements)} elements; "
             f"{'simulating on' if solve else 'building'} this mesh needs about {_gb(need)} GB "
-            f"of memory, more than {limits.memory_text()}; use a coarser mesh, or raise "
+            f"of memory, more than {limits.memory_text()}; use a coarser mesh{hint}, or raise "
             f"limits.max_memory_GB",
             fields=fields,
             limit="max_memory_GB",
@@ -248,6 +314,7 @@ def check_run(
     *,
     keep_frames: bool = False,
     element: str = "linear_tet",
+    solver: str = "scipy",
 ) -> None:
     """Refuse an insertion with too many steps or targets, or one whose frames do not fit."""
     steps = step_count(depth_mm, step_mm)
@@ -266,15 +333,16 @@ def check_run(
             fields=("targets.points_mm",),
             limit="max_targets",
         )
-    need = estimate_memory_bytes(n_nodes, n_elements, steps, keep_frames, element)
+    need = estimate_memory_bytes(n_nodes, n_elements, steps, keep_frames, element, solver)
     if need > limits.memory_bytes():
         frames = " and keeping every step for the time series" if keep_frames else ""
+        alt = estimate_memory_bytes(n_nodes, n_elements, steps, keep_frames, element, "pardiso")
         raise WorkLimitError(
             f"{_n(steps)} needle steps (needle.depth_mm = {depth_mm:g}, simulation.step_mm = "
             f"{step_mm:g}) on {_n(n_nodes)} nodes{frames} need about {_gb(need)} GB of memory, "
             f"more than {limits.memory_text()}; use a larger step, a coarser mesh"
-            f"{', output.time_series = false' if keep_frames else ''}, or raise "
-            f"limits.max_memory_GB",
+            f"{', output.time_series = false' if keep_frames else ''}"
+            f"{_pardiso_hint(alt, solver, limits, 'run')}, or raise limits.max_memory_GB",
             fields=("needle.depth_mm", "simulation.step_mm", "mesh"),
             limit="max_memory_GB",
         )
