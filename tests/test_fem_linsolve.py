@@ -375,3 +375,15 @@ def test_every_builtin_solver_is_registered_whichever_module_is_imported_first(f
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "['auto', 'pardiso', 'scipy'] PardisoSolver"
+
+
+def test_a_free_block_factor_computes_the_inertia_only_when_asked():
+    """SuperLU's inertia copies U (20 ms a factorization on the band mesh): the free-block
+    factor must not ask for it before its caller does."""
+    calls = []
+    inner = linsolve.Factor(lambda b: 2.0 * b, 5, lambda: calls.append(1) or 0)
+    f = linsolve._FreeBlockFactor(inner, 5, np.arange(3))
+    np.testing.assert_array_equal(f(np.ones(3)), 2.0 * np.ones(3))
+    assert not calls
+    assert f.negative_eigenvalues == 0 and calls == [1]
+    assert linsolve._FreeBlockFactor(lambda b: b, 5, np.arange(3)).negative_eigenvalues is None

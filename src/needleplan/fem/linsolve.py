@@ -514,11 +514,11 @@ class _FreeBlockFactor(Factor):
             full[free] = b
             return np.asarray(inner(full))[free]
 
-        neg = getattr(inner, "negative_eigenvalues", None) if isinstance(inner, Factor) else None
+        # the inertia stays lazy: SuperLU's costs a copy of U (20 ms on the band mesh)
         super().__init__(
             solve,
             free.size,
-            (lambda: inner.negative_eigenvalues) if neg is not None else None,
+            (lambda: inner.negative_eigenvalues) if isinstance(inner, Factor) else None,
             single=bool(getattr(inner, "single", False)),
         )
 
