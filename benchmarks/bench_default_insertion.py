@@ -11,8 +11,8 @@ ratio is comparable on a noisy machine:
 - ``new default``: whatever the embedded default scenario is now (the band mesh);
 - optional extra variants given with ``--variant NAME:override;override``.
 
-Usage: ``python benchmarks/bench_default_insertion.py [--repeats 3] [--out benchmarks/results]``.
-Writes ``default_insertion.json`` and ``default_insertion.md``.
+Usage: ``python benchmarks/bench_default_insertion.py [--repeats 3] [--out benchmarks/results]
+[--name default_insertion]``. Writes ``NAME.json`` and ``NAME.md``.
 """
 
 from __future__ import annotations
@@ -67,6 +67,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     ap.add_argument("--variant", action="append", default=[])
+    ap.add_argument("--name", default="default_insertion")
     args = ap.parse_args()
     variants = {
         "old default (nodal, linear tets)": OLD,
@@ -80,7 +81,7 @@ def main() -> None:
     base = rows["old default (nodal, linear tets)"]["median_s"]
     args.out.mkdir(parents=True, exist_ok=True)
     data = {"machine": platform.platform(), "repeats": args.repeats, "rows": rows}
-    (args.out / "default_insertion.json").write_text(json.dumps(data, indent=2))
+    (args.out / f"{args.name}.json").write_text(json.dumps(data, indent=2))
     lines = [
         "| variant | nodes | median s | min s | max s | ratio to old | Newton its | "
         "peak heap MB | error mm | force N |",
@@ -93,10 +94,12 @@ def main() -> None:
             f"{r['peak_python_heap_MB']:.0f} | {r['error_mm']:.3f} | {r['final_force_N']:.2f} |"
         )
     text = "\n".join(lines) + "\n"
-    (args.out / "default_insertion.md").write_text(
+    variants = "".join(f" --variant '{v}'" for v in args.variant)
+    (args.out / f"{args.name}.md").write_text(
         "# Default insertion: new (issue 7) beside old\n\n"
-        f"`python benchmarks/bench_default_insertion.py --repeats {args.repeats}`, "
-        f"{platform.platform()}\n\n" + text
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
+        f"`python benchmarks/bench_default_insertion.py --repeats {args.repeats}{variants} "
+        f"--name {args.name}`, {platform.platform()}\n\n" + text
     )
     print(text)
 

@@ -335,3 +335,26 @@ def test_a_single_precision_factor_is_never_reused_as_a_direct_solver():
     assert again.factorizations >= 1 and not again.factorization.solve.single
     ref = solve_equilibrium(asm, cons2, options=NewtonOptions(rtol=1e-10))
     np.testing.assert_allclose(again.displacement, ref.displacement, atol=1e-8)
+
+
+def test_a_guess_starts_newton_and_a_bad_one_falls_back_to_the_start_state():
+    """``u_guess``: from the exact end state Newton stops at once; from a guess nearby it
+    needs fewer iterations than from rest; from a guess that inverts elements it falls back
+    to the load path from the start state. Every run ends in the same state."""
+    mesh, nodes, vals = sheared_block(shear=6.0)
+    asm = Assembler(mesh.nodes, mesh.tets, NeoHookean(lam=LAM, mu=MU))
+    cons = NodalConstraints.fixed(nodes, vals)
+    opt = NewtonOptions(rtol=1e-12, dtol=1e-10)
+    plain = solve_equilibrium(asm, cons, options=opt)
+    exact = solve_equilibrium(asm, cons, options=opt, u_guess=plain.displacement)
+    near = solve_equilibrium(asm, cons, options=opt, u_guess=0.95 * plain.displacement)
+    wild = np.zeros_like(plain.displacement)
+    wild[:, 2] = -3.0 * mesh.nodes[:, 2]  # every element turned inside out
+    bad = solve_equilibrium(asm, cons, options=opt, u_guess=wild)
+    for res in (exact, near, bad):
+        np.testing.assert_allclose(res.displacement, plain.displacement, atol=1e-8)
+    assert exact.iterations <= 1 < plain.iterations
+    assert near.iterations < plain.iterations
+    assert bad.increments >= 1 and bad.iterations >= plain.iterations
+    with pytest.raises(ValueError, match="u_guess"):
+        solve_equilibrium(asm, cons, options=opt, u_guess=np.zeros((3, 3)))

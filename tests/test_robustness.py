@@ -7,6 +7,7 @@ silent nonsense, unclear messages. Output-folder safety is in test_output_stagin
 
 import math
 import os
+import re
 import time
 
 import numpy as np
@@ -136,9 +137,11 @@ def test_a_memory_refusal_says_when_pardiso_would_fit():
     mesh = ["mesh.preset=uniform", "mesh.element_size_mm=2.5533"]
     mesh.append('simulation.linear_solver="scipy"')
     sc = load_scenario(None, [*mesh, "limits.max_memory_GB=10"])
-    with pytest.raises(WorkLimitError, match=r"needleplan\[fast\].*about 5\.7 GB") as info:
+    # (about 5.7 GB where numba is installed, 5.5 GB without: the libraries' base)
+    with pytest.raises(WorkLimitError, match=r"needleplan\[fast\].*about 5\.[5-7] GB") as info:
         sc.check_work()
-    assert "about 21.0 GB" in str(info.value) and "limits.max_memory_GB = 10" in str(info.value)
+    assert "limits.max_memory_GB = 10" in str(info.value)
+    assert re.search(r"needs about 2[01]\.\d GB", str(info.value))
     with pytest.raises(WorkLimitError) as info:
         load_scenario(None, [*mesh, "limits.max_memory_GB=2"]).check_work()
     assert "needleplan[fast]" not in str(info.value)
@@ -454,8 +457,7 @@ def test_memory_estimate_bounds_a_measured_insertion():
     code = (
         "import json, re; import needleplan as npl;"
         "from needleplan.scenario import load_scenario;"
-        "sc = load_scenario(None, ['mesh.element_size_mm=9', 'needle.depth_mm=6',"
-        " 'simulation.step_mm=2']);"
+        "sc = load_scenario(None, ['mesh.preset=paper']);"
         "r, p = npl.simulate(sc, keep_frames=True); m = p.tissue.mesh;"
         "print(json.dumps([m.n_nodes, m.n_elements, len(r.steps),"
         " 1024 * int(re.search(r'VmHWM:\\s*(\\d+)', open('/proc/self/status').read())[1])]))"
@@ -465,16 +467,27 @@ def test_memory_estimate_bounds_a_measured_insertion():
     estimate = estimate_memory_bytes(
         n, m, steps, keep_frames=True, element="nodal_volume_tet", solver="auto"
     )
-    assert peak <= estimate <= 3 * peak  # conservative, and not absurdly so
+    # a whole insertion (what the model is calibrated on): conservative, not absurdly so
+    print(f"peak {peak / 2**20:.0f} MiB, estimate {estimate / 2**20:.0f} MiB")
+    assert peak <= estimate <= 3 * peak
 
 
-def test_memory_model_follows_the_solver_and_bounds_the_published_peaks():
+def test_memory_model_follows_the_solver_and_bounds_the_published_peaks(monkeypatch):
     """The calibrated model (workload.MEMORY_MODEL) against peaks measured on whole insertions
     (BENCHMARKS.md, benchmarks/results/bench_insertion_memory.md): above each, by less than 2x;
     Pardiso's below SuperLU's; 'auto' is Pardiso's where pypardiso is installed."""
     import importlib.util
 
+    from needleplan import workload
     from needleplan.workload import estimate_memory_bytes, memory_model_solver
+
+    # the peaks were measured with numba installed (the [fast] extra): its base
+    base = workload.BASE_BYTES
+    measured_base = {"scipy": base["plain"] + base["numba"]}
+    measured_base["pardiso"] = measured_base["scipy"] + base["pardiso"]
+    monkeypatch.setattr(
+        workload, "base_memory_bytes", lambda solver: measured_base[memory_model_solver(solver)]
+    )
 
     MiB = 2.0**20
     measured = [  # nodes, elements, element, solver, peak MiB

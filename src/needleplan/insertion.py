@@ -112,6 +112,10 @@ class InsertionSettings:
         single-ball model); see :mod:`needleplan.embedded`
     station_spacing_mm : distance between embedded contact stations along the needle, mm
     contact_stiffness_N_per_mm2 : penalty stiffness of the embedded contact per mm of needle
+    predictor : embedded needle: start each step's Newton iterations from the last step's
+        motion repeated (the load path still starts at the converged state, and a guess that
+        fails falls back to it); False: from the converged state. The nodal model always
+        starts from the converged state (its mesh adaptation moves nodes between steps)
     """
 
     step_mm: float = 1.0
@@ -128,6 +132,7 @@ class InsertionSettings:
     normal_contact_radius_mm: float | None = NEEDLE_RADIUS_MM
     station_spacing_mm: float = 0.5
     contact_stiffness_N_per_mm2: float = 2.0
+    predictor: bool = True
 
     def __post_init__(self) -> None:
         if self.interaction not in ("embedded", "nodal"):

@@ -397,6 +397,9 @@ class SimulationConfig(_Model):
     # factor GMRES's preconditioner in single precision (where the solver can): same
     # iterations, cheaper solves; false: double precision
     krylov_single_precision: bool = True
+    # start each step's Newton iterations from the last step's motion repeated (embedded
+    # needle; a guess that fails falls back to the converged state)
+    step_predictor: bool = True
 
     @field_validator("linear_solver")
     @classmethod
@@ -446,6 +449,7 @@ class SimulationConfig(_Model):
                 krylov_single_precision=self.krylov_single_precision,
             ),
             max_state_iterations=self.max_state_iterations,
+            predictor=self.step_predictor,
             pickup_radius=self.pickup_radius_elements,
             length_cap=self.friction_length_cap_elements,
             min_dihedral_deg=self.min_dihedral_deg,

@@ -12,7 +12,8 @@ Memory model (calibrated: peak resident memory of whole insertions, uniform phan
 to 20 000 nodes and one of 50 669, both models, both solvers; ``benchmarks/
 bench_insertion_memory.py``): ``base + e m + c N^(4/3)`` bytes for m elements and N = 3n
 displacement unknowns, with ``c`` and ``e`` by the linear solver the scenario resolves to and
-the element (:data:`MEMORY_MODEL`), then a 25 % margin. ``N^(4/3)`` is how the fill of a nested
+the element (:data:`MEMORY_MODEL`), ``base`` by what is installed (:data:`BASE_BYTES`), then a
+25 % margin. ``N^(4/3)`` is how the fill of a nested
 dissection factorization of a 3D mesh grows; the fit is within 5 % of every measured peak. Kept
 frames for the time series add ``56 n + 72 m`` bytes per step.
 """
@@ -161,17 +162,33 @@ def step_count(depth_mm: float, step_mm: float) -> float:
 
 
 #: Calibrated peak-memory model of one insertion (module docstring): for (solver, element),
-#: (base bytes, bytes per element, bytes per unknown^(4/3)), fitted on whole insertions
+#: (bytes per element, bytes per unknown^(4/3)), fitted on whole insertions
 #: (``benchmarks/results/bench_insertion_memory.md``). The nodal-volume tet couples two rings
 #: of neighbours: more fill and a larger tangent per element.
-MEMORY_MODEL: dict[tuple[str, str], tuple[float, float, float]] = {
-    ("pardiso", "linear_tet"): (227e6, 0.0, 376.0),
-    ("scipy", "linear_tet"): (216e6, 0.0, 681.0),
-    ("pardiso", "nodal_volume_tet"): (246e6, 6972.0, 297.0),
-    ("scipy", "nodal_volume_tet"): (205e6, 8650.0, 1760.0),
+MEMORY_MODEL: dict[tuple[str, str], tuple[float, float]] = {
+    ("pardiso", "linear_tet"): (0.0, 376.0),
+    ("scipy", "linear_tet"): (0.0, 681.0),
+    ("pardiso", "nodal_volume_tet"): (6972.0, 297.0),
+    ("scipy", "nodal_volume_tet"): (8650.0, 1760.0),
 }
+#: Resident memory before any mesh (bytes): Python and the plain install's libraries, plus
+#: numba's compiler where it is installed, plus MKL for Pardiso (the fits' constant terms:
+#: 205-216 MB with numba and SuperLU, 227-246 MB with Pardiso; about 120 MB plain).
+BASE_BYTES = {"plain": 120e6, "numba": 100e6, "pardiso": 25e6}
 #: Margin on the fitted model (a safe estimate, not a prediction).
 MEMORY_MARGIN = 1.25
+
+
+def base_memory_bytes(solver: str = "scipy") -> float:
+    """Resident memory of a run before its mesh (:data:`BASE_BYTES`), bytes."""
+    import importlib.util
+
+    total = BASE_BYTES["plain"]
+    if importlib.util.find_spec("numba") is not None:
+        total += BASE_BYTES["numba"]
+    if memory_model_solver(solver) == "pardiso":
+        total += BASE_BYTES["pardiso"]
+    return total
 
 
 def memory_model_solver(linear_solver: str) -> str:
@@ -209,7 +226,8 @@ def estimate_memory_bytes(
     key = (memory_model_solver(solver), element)
     if key not in MEMORY_MODEL:
         key = (key[0], "nodal_volume_tet")
-    base, per_element, fill = MEMORY_MODEL[key]
+    per_element, fill = MEMORY_MODEL[key]
+    base = base_memory_bytes(solver)
     total = MEMORY_MARGIN * (base + per_element * n_elements + fill * (3.0 * n_nodes) ** (4 / 3))
     if keep_frames:
         total += (steps + 1) * (56.0 * n_nodes + 72.0 * n_elements)

@@ -458,6 +458,7 @@ def solve_equilibrium(
     start_state: tuple[Array, sp.csr_matrix | None] | None = None,
     factorization: Factorization | None = None,
     patterns: PatternMemory | None = None,
+    u_guess: Array | None = None,
 ) -> EquilibriumResult:
     """Equilibrium under prescribed components and dead loads, stepping the load as needed.
 
@@ -487,6 +488,11 @@ def solve_equilibrium(
         (:func:`~needleplan.fem.linsolve.factorize_free`): pass the same memory to the solves
         of one simulation, so that their factorizations share a few analyses. Default: a new
         memory for this solve.
+    u_guess : (n, 3) mm, optional
+        A guess of the end state (a predictor, e.g. the last step's motion repeated): Newton
+        starts the whole step from it. The load path still starts at ``u_start``: if the
+        guess does not converge (or inverts an element), the step starts again from
+        ``u_start`` as without a guess. ``start_state`` then is not used.
 
     Raises
     ------
@@ -515,6 +521,17 @@ def solve_equilibrium(
     t, dt = 0.0, min(max(initial_increment, 1e-6), 1.0)
     cutbacks = increments = 0
     cache = start_state
+    if u_guess is not None and dt >= 1.0:
+        guess = np.array(u_guess, dtype=np.float64).reshape(-1)
+        if guess.size != 3 * n or not np.all(np.isfinite(guess)):
+            raise ValueError(f"u_guess must be finite, of shape ({n}, 3)")
+        try:
+            u, cache = inc.run(guess, v_end, f_end, None)
+            t = 1.0
+            increments = 1
+        except SolverError as exc:
+            log.debug("the guess did not converge (%s): from the start state", exc)
+            inc.fact = None  # it may have been factorized at a diverging iterate
     while t < 1.0:
         t_new = min(1.0, t + dt)
         if 1.0 - t_new < 1e-12:
