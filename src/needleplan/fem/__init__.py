@@ -14,6 +14,7 @@ if TYPE_CHECKING:
     from needleplan.fem.constraints import NodalConstraints
     from needleplan.fem.linsolve import (
         LinearSolver,
+        PatternMemory,
         ScipySolver,
         available_linear_solvers,
         factorize,
@@ -42,6 +43,7 @@ __all__ = [
     "NewtonOptions",
     "NodalConstraints",
     "PardisoSolver",
+    "PatternMemory",
     "ScipySolver",
     "StaticResult",
     "available_linear_solvers",
@@ -64,6 +66,7 @@ __getattr__, __dir__ = lazy_exports(
         "NodalConstraints": "needleplan.fem.constraints",
         "LinearSolver": "needleplan.fem.linsolve",
         "ScipySolver": "needleplan.fem.linsolve",
+        "PatternMemory": "needleplan.fem.linsolve",
         "PardisoSolver": "needleplan.fem.pardiso",
         "get_linear_solver": "needleplan.fem.linsolve",
         "available_linear_solvers": "needleplan.fem.linsolve",

@@ -492,7 +492,7 @@ def solve_equilibrium(
         A guess of the end state (a predictor, e.g. the last step's motion repeated): Newton
         starts the whole step from it. The load path still starts at ``u_start``: if the
         guess does not converge (or inverts an element), the step starts again from
-        ``u_start`` as without a guess. ``start_state`` then is not used.
+        ``u_start`` as without a guess (and only then uses ``start_state``).
 
     Raises
     ------
