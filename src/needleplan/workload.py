@@ -13,9 +13,9 @@ to 20 000 nodes and one of 50 669, both models, both solvers; ``benchmarks/
 bench_insertion_memory.py``): ``base + e m + c N^(4/3)`` bytes for m elements and N = 3n
 displacement unknowns, with ``c`` and ``e`` by the linear solver the scenario resolves to and
 the element (:data:`MEMORY_MODEL`), ``base`` by what is installed (:data:`BASE_BYTES`), then a
-25 % margin. ``N^(4/3)`` is how the fill of a nested
-dissection factorization of a 3D mesh grows; the fit is within 5 % of every measured peak. Kept
-frames for the time series add ``56 n + 72 m`` bytes per step.
+25 % margin. ``N^(4/3)`` is how the fill of a nested dissection factorization of a 3D mesh
+grows; the fit is within 5 % of every measured peak. Kept frames for the time series add
+``56 n + 72 m`` bytes per step.
 """
 
 from __future__ import annotations
