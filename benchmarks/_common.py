@@ -107,6 +107,20 @@ print(json.dumps({"runs": runs, "peak_rss_mib": hwm / 1024.0, "import_s": t_impo
 """
 
 
+def run_json_child(code: str, spec: dict[str, Any], src: Path | None = None) -> dict[str, Any]:
+    """Run ``python -c code json(spec)`` (``src`` first on the path, one thread) and return
+    the JSON object its stdout ends with; RuntimeError with its stderr's tail if it fails."""
+    proc = subprocess.run(
+        [sys.executable, "-c", code, json.dumps(spec)],
+        env=child_env(src),
+        capture_output=True,
+        text=True,
+    )
+    if proc.returncode != 0:
+        raise RuntimeError(f"benchmark child failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 def power_law_fit(x: list[float], y: list[float]) -> tuple[float, float] | None:
     """Least-squares ``y = c x^p`` in log-log: (c, p), or None for fewer than two points."""
     import numpy as np

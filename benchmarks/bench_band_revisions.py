@@ -12,11 +12,9 @@ Usage: ``python benchmarks/bench_band_revisions.py [--base 5ed34b2] [--repeats 2
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
 import sys
 
-from _common import ROOT, child_env, export_revision, log, machine, write_results
+from _common import ROOT, export_revision, log, machine, run_json_child, write_results
 
 BAND = ["mesh.band={half_width_mm=10,element_size_mm=5}", "mesh.axial_element_size_mm=6.5"]
 
@@ -50,14 +48,7 @@ def main() -> None:
         src = export_revision(rev) if rev != "HEAD" else ROOT / "src"
         log(f"{rev}: {src}")
         spec = {"overrides": overrides, "repeats": args.repeats}
-        out = subprocess.run(
-            [sys.executable, "-c", _CHILD, json.dumps(spec)],
-            env=child_env(src),
-            capture_output=True,
-            text=True,
-            check=True,
-        )
-        rows.append({"revision": rev, **json.loads(out.stdout.strip().splitlines()[-1])})
+        rows.append({"revision": rev, **run_json_child(_CHILD, spec, src)})
     lines = [
         f"{info['date_utc']}, revision {info['revision']}, {info['cpus']} CPUs (load "
         f"{info['load_avg_1min']:.1f} at start), one thread; `python "

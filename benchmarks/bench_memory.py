@@ -14,11 +14,8 @@ results/bench_memory.{json,md}
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
-import sys
 
-from _common import child_env, log, machine, power_law_fit, write_results
+from _common import log, machine, power_law_fit, run_json_child, write_results
 
 _CHILD = r"""
 import json, sys
@@ -81,16 +78,10 @@ def main() -> None:
             for n in (int(s) for s in args.nodes.split(",")):
                 spec = {"nodes": n, "solver": solver, "single": single}
                 log(f"{solver} single={single} ~{n} nodes ...")
-                out = subprocess.run(
-                    [sys.executable, "-c", _CHILD, json.dumps(spec)],
-                    env=child_env(None),
-                    capture_output=True,
-                    text=True,
-                )
-                if out.returncode != 0:
-                    log(out.stderr[-2000:])
-                    continue
-                rows.append({**spec, **json.loads(out.stdout.strip().splitlines()[-1])})
+                try:
+                    rows.append({**spec, **run_json_child(_CHILD, spec)})
+                except RuntimeError as exc:
+                    log(str(exc)[-2000:])
     md = [
         "# Memory of the factorization against mesh size",
         "",

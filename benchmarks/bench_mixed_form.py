@@ -17,13 +17,11 @@ Usage: ``python benchmarks/bench_mixed_form.py [--repeats 3] [--meshes default,b
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
-import subprocess
 import sys
 
 import numpy as np
-from _common import child_env, log, machine, write_results
+from _common import log, machine, run_json_child, write_results
 
 MESHES = {
     "default": [],
@@ -74,15 +72,7 @@ print(json.dumps({
 
 def run(solver: str, form: str, overrides: list[str], repeats: int) -> dict:
     spec = {"solver": solver, "form": form, "overrides": overrides, "repeats": repeats}
-    proc = subprocess.run(
-        [sys.executable, "-c", _CHILD, json.dumps(spec)],
-        env=child_env(None),
-        capture_output=True,
-        text=True,
-    )
-    if proc.returncode != 0:
-        raise RuntimeError(f"child failed:\n{proc.stderr[-3000:]}")
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out = run_json_child(_CHILD, spec)
     walls = [r["wall_s"] for r in out["runs"]]
     return {
         **out,

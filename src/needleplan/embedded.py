@@ -93,7 +93,6 @@ class EmbeddedInsertion(RunState):
         # the passes of a step start where the last one converged: reuse that assembly
         self.asm = LastEvaluation(self.asm)
         self.u_prev = np.zeros((self.n, 3))  # displacement one step earlier (predictor)
-        self.predict = settings.predictor
         self.Q = np.eye(3) - np.outer(self.v, self.v)
         self.radius = settings.contact_radius_mm
         r_n = settings.normal_contact_radius_mm
@@ -299,7 +298,7 @@ class EmbeddedInsertion(RunState):
                 patterns=self.patterns,
                 # the first pass starts Newton from the predicted state (the last step's
                 # motion repeated), later passes from the last pass's converged state
-                u_guess=predicted if passes == 1 and self.predict else None,
+                u_guess=predicted if passes == 1 and st.predictor else None,
             )
             self.factorization = eq.take_factorization()
             newton_its += eq.iterations

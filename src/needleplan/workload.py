@@ -179,14 +179,18 @@ BASE_BYTES = {"plain": 120e6, "numba": 100e6, "pardiso": 25e6}
 MEMORY_MARGIN = 1.25
 
 
-def base_memory_bytes(solver: str = "scipy") -> float:
-    """Resident memory of a run before its mesh (:data:`BASE_BYTES`), bytes."""
+def base_memory_bytes(model_solver: str = "scipy") -> float:
+    """Resident memory (bytes) of a run before its mesh (:data:`BASE_BYTES`).
+
+    ``model_solver``: the memory model's solver, ``"pardiso"`` or ``"scipy"``
+    (:func:`memory_model_solver`).
+    """
     import importlib.util
 
     total = BASE_BYTES["plain"]
     if importlib.util.find_spec("numba") is not None:
         total += BASE_BYTES["numba"]
-    if memory_model_solver(solver) == "pardiso":
+    if model_solver == "pardiso":
         total += BASE_BYTES["pardiso"]
     return total
 
@@ -223,11 +227,10 @@ def estimate_memory_bytes(
     element : ``"linear_tet"`` or ``"nodal_volume_tet"`` (others: the larger model)
     solver : linear solver name (:func:`memory_model_solver`)
     """
-    key = (memory_model_solver(solver), element)
-    if key not in MEMORY_MODEL:
-        key = (key[0], "nodal_volume_tet")
-    per_element, fill = MEMORY_MODEL[key]
-    base = base_memory_bytes(solver)
+    family = memory_model_solver(solver)
+    larger = MEMORY_MODEL[family, "nodal_volume_tet"]
+    per_element, fill = MEMORY_MODEL.get((family, element), larger)
+    base = base_memory_bytes(family)
     total = MEMORY_MARGIN * (base + per_element * n_elements + fill * (3.0 * n_nodes) ** (4 / 3))
     if keep_frames:
         total += (steps + 1) * (56.0 * n_nodes + 72.0 * n_elements)
