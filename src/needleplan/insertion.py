@@ -120,7 +120,9 @@ class InsertionSettings:
 
     step_mm: float = 1.0
     newton: NewtonOptions = field(
-        default_factory=lambda: NewtonOptions(rtol=1e-6, dtol=1e-5, reuse_factorization=True)
+        default_factory=lambda: NewtonOptions(
+            rtol=1e-6, dtol=1e-5, reuse_factorization=True, anderson_depth=5
+        )
     )
     max_state_iterations: int = 12
     pickup_radius: float = 0.75

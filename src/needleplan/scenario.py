@@ -380,6 +380,9 @@ class SimulationConfig(_Model):
     newton_rtol: Annotated[float, Field(gt=0, lt=1)] = 1e-6
     newton_max_iterations: Annotated[int, Field(ge=1, le=200)] = 60
     newton_reuse_ratio: Annotated[float, Field(gt=0, lt=1)] = 0.6
+    # modified Newton: Anderson mixing of the last this many steps of a kept factorization
+    # (0: off); systems solved by GMRES (krylov_min_dofs and above) do not use it
+    newton_anderson_depth: Annotated[int, Field(ge=0, le=50)] = 5
     max_state_iterations: Annotated[int, Field(ge=1, le=200)] = 12
     pickup_radius_elements: PositiveFloat = 0.75
     friction_length_cap_elements: PositiveFloat = 1.0
@@ -442,6 +445,7 @@ class SimulationConfig(_Model):
                 linear_solver=self.linear_solver,
                 reuse_factorization=self.modified_newton,
                 reuse_max_ratio=self.newton_reuse_ratio,
+                anderson_depth=self.newton_anderson_depth,
                 krylov_iterations=self.krylov_iterations,
                 krylov_min_dofs=self.krylov_min_dofs,
                 krylov_forcing_max=self.krylov_forcing_max,

@@ -23,6 +23,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from needleplan.errors import ConvergenceError, ElementInversionError, SolverError
+from needleplan.fem.acceleration import AndersonMixing
 from needleplan.fem.assembly import Assembler
 from needleplan.fem.condensed import (
     condensed_parts,
@@ -86,6 +87,12 @@ class NewtonOptions:
         far less accurate as a preconditioner than float32 round-off. The step after a
         refactorization then comes from GMRES too (one or two iterations), not from the factor
         alone; the converged state is the same to the Newton tolerance.
+    anderson_depth : with ``reuse_factorization`` and without GMRES, accelerate the modified
+        Newton iterations of a kept factorization by Anderson mixing of the last this many
+        steps (:mod:`needleplan.fem.acceleration`; 0: off). The kept factor's linear
+        convergence becomes that of GMRES on the preconditioned system, without products with
+        the tangent; fewer iterations also mean fewer refactorizations (each is triggered by a
+        slow iteration). The history restarts at every refactorization.
     """
 
     rtol: float = 1e-10
@@ -102,6 +109,7 @@ class NewtonOptions:
     krylov_min_dofs: int = 0
     krylov_forcing_max: float = 1e-2
     krylov_single_precision: bool = True
+    anderson_depth: int = 0
 
     def __post_init__(self) -> None:
         if not (self.rtol > 0 and self.dtol > 0 and self.atol >= 0):
@@ -110,6 +118,8 @@ class NewtonOptions:
             raise ValueError("iteration limits must be non-negative (max_iterations >= 1)")
         if not 1e-8 <= self.krylov_forcing_max < 1:
             raise ValueError("krylov_forcing_max must be in [1e-8, 1)")
+        if self.anderson_depth < 0:
+            raise ValueError("anderson_depth must be >= 0")
         if self.krylov_iterations < 0 or self.krylov_refactor_after < 1 or self.krylov_min_dofs < 0:
             raise ValueError(
                 "krylov_iterations and krylov_min_dofs must be >= 0, krylov_refactor_after >= 1"
@@ -214,6 +224,12 @@ class _Increment:
         # Residuals below this are round-off (forces of strain ~1e-13 in double precision).
         self.roundoff = 1e3 * np.finfo(float).eps * assembler.force_scale
         self.size = float(np.ptp(assembler.reference_nodes, axis=0).max())
+        # Anderson mixing of the kept factorization's steps (None: not accelerated)
+        self.mixing = (
+            AndersonMixing(options.anderson_depth)
+            if options.anderson_depth and options.reuse_factorization and not self.krylov
+            else None
+        )
 
     def tangent(self, u: Array) -> tuple[Array, sp.csr_matrix]:
         """Internal force and tangent at u (the coupling unsummed when the solver allows)."""
@@ -243,6 +259,8 @@ class _Increment:
             K_loc = parts.local
             K_fp = parts.block(self.free, self.pd)
         self.fact = None  # free the old factorization before computing the next
+        if self.mixing is not None:
+            self.mixing.reset()  # the fixed-point map changes with the factor
         solve = None
         if self.free.size:
             solve = factorize_free(
@@ -268,6 +286,11 @@ class _Increment:
         opt = self.opt
         nonlinear = self.asm.material.nonlinear
         u = u.copy()
+        if self.mixing is not None:
+            # New targets and loads shift the map by a constant, so its differences would
+            # still hold; but they sampled the tangent at other states, and carried across
+            # solves they mislead as often as they help: each solve mixes its own steps.
+            self.mixing.reset()
         if cache is None:
             cache = self.evaluate(u)
         dnorm = np.inf
@@ -281,14 +304,19 @@ class _Increment:
             self.history.append(rnorm)
             ref = max(float(np.linalg.norm(f_int)), float(np.linalg.norm(f_ext)))
             tol = opt.rtol * ref + opt.atol + self.roundoff
-            gap = v_target - self.local(u)[self.pd]
+            u_loc = self.local(u)
+            gap = v_target - u_loc[self.pd]
             closed = float(np.abs(gap).max(initial=0.0)) <= 1e-12 * (
                 1.0 + float(np.abs(v_target).max(initial=0.0))
             )
             if it > 0 and closed and rnorm <= tol:
                 # size of the next increment, estimated from the last one and the residual ratio
                 # (quadratic convergence makes it negligible once the residual has collapsed)
-                d_next = dnorm * min(1.0, rnorm / r_last) if np.isfinite(r_last) else dnorm
+                d_next = (
+                    dnorm * min(1.0, rnorm / r_last)
+                    if np.isfinite(r_last) and r_last > 0
+                    else dnorm
+                )
                 small_step = d_next <= opt.dtol * float(np.linalg.norm(u)) + 1e-9 * self.size
                 if not nonlinear or small_step or rnorm <= 10 * self.roundoff:
                     return u, cache
@@ -333,7 +361,13 @@ class _Increment:
                     rhs = rhs - self.fact.K_fp @ gap
                 d_loc = np.zeros(self.asm.n_dofs)
                 if self.free.size:
-                    d_loc[self.free] = self.fact.solve(rhs)  # type: ignore[operator]
+                    d_f = self.fact.solve(rhs)  # type: ignore[operator]
+                    if self.mixing is not None:
+                        if closed:  # the map x -> x - K0^-1 r(x) on the free dofs
+                            d_f = self.mixing.step(u_loc[self.free], d_f)
+                        else:  # prescribed values still move: not that map
+                            self.mixing.reset()
+                    d_loc[self.free] = d_f
             d_loc[self.pd] = gap
             d = self.glob(d_loc)
             self.iterations += 1

@@ -1,0 +1,85 @@
+"""Anderson acceleration of a fixed-point iteration (for modified Newton).
+
+Modified Newton iterates ``x <- x + g(x)`` with ``g(x) = -K0^{-1} r(x)``, a kept factorization
+``K0`` of an earlier tangent: it converges linearly, at a rate set by how far the current
+tangent has moved from ``K0``. Anderson's method (type II, mixing 1; Walker & Ni, SIAM J.
+Numer. Anal. 49, 2011) replaces the step ``g_k`` by
+
+    d_k = g_k - (dX + dG) gamma,   gamma = argmin || g_k - dG gamma ||_2,
+
+where the columns of ``dX`` and ``dG`` are the last ``m`` differences of the iterates and of
+their steps. On a linear problem this is GMRES on the preconditioned system ``K0^{-1} K``
+(the same iterates, without products with ``K``), so error components that ``K0`` handles
+badly (a changed contact, a stiffened region) are removed in a few iterations instead of
+decaying geometrically. Each step costs a small least-squares problem (``n x m``) and no
+extra residual or solve.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+class AndersonMixing:
+    """The last ``depth`` iterates and steps of one fixed-point iteration, and its mixing.
+
+    Parameters
+    ----------
+    depth : number of differences kept (m >= 1).
+    max_growth : a mixed step longer than this many times the plain step is not trusted
+        (the least-squares problem was ill-conditioned): the plain step is used and the
+        history restarted.
+    """
+
+    def __init__(self, depth: int, max_growth: float = 10.0) -> None:
+        if depth < 1:
+            raise ValueError("depth must be >= 1")
+        self.depth = int(depth)
+        self.max_growth = float(max_growth)
+        self._x: Array | None = None  # last iterate, (n,)
+        self._g: Array | None = None  # its plain step, (n,)
+        self._dx: list[Array] = []
+        self._dg: list[Array] = []
+
+    def reset(self) -> None:
+        """Forget the history (the map changed: a new factorization or new constraints)."""
+        self._x = self._g = None
+        self._dx.clear()
+        self._dg.clear()
+
+    def restart(self) -> None:
+        """Forget the last iterate, keep the differences.
+
+        For the same map shifted by a constant (new loads or prescribed values with the same
+        factorization, free dofs and frames): each difference pair still samples the same
+        Jacobian, but the last iterate and the next one belong to different maps.
+        """
+        self._x = self._g = None
+
+    @property
+    def size(self) -> int:
+        """Differences held."""
+        return len(self._dx)
+
+    def step(self, x: Array, g: Array) -> Array:
+        """The mixed step at iterate ``x`` (n,) with plain step ``g`` (n,); records both."""
+        if self._x is not None and self._g is not None:
+            self._dx.append(x - self._x)
+            self._dg.append(g - self._g)
+            if len(self._dx) > self.depth:
+                del self._dx[0], self._dg[0]
+        self._x, self._g = x.copy(), g.copy()
+        if not self._dx:
+            return g
+        dG = np.column_stack(self._dg)
+        gamma, *_ = np.linalg.lstsq(dG, g, rcond=1e-10)
+        d = g - (np.column_stack(self._dx) + dG) @ gamma
+        longest = self.max_growth * float(np.linalg.norm(g))
+        if not (np.all(np.isfinite(d)) and float(np.linalg.norm(d)) <= longest):
+            self._dx.clear()
+            self._dg.clear()
+            return g
+        return d
