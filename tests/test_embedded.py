@@ -198,3 +198,35 @@ def test_the_cut_stays_on_the_needle_on_a_mesh_that_resolves_the_contact_ball():
         off_axis[normal] = np.linalg.norm(normal_part, axis=1)
     assert off_axis[0.635].max() < 0.05
     assert off_axis[None].mean() > 5 * off_axis[0.635].mean()
+
+
+def test_the_straight_path_seed_spares_the_analyses_of_a_growing_coupling(monkeypatch):
+    """The embedded needle seeds its run's patterns with the couplings of stations along its
+    straight path: its factorizations reach the solver on fewer patterns than when the
+    coupling grows into them step by step, and the answer is the same to solver tolerance."""
+    import scipy.sparse as sp
+
+    import needleplan as npl
+    import needleplan.embedded as em
+    from needleplan.fem.linsolve import ScipySolver, pattern_key, register_linear_solver
+    from needleplan.scenario import load_scenario
+
+    keys: list[bytes] = []
+
+    class Recording(ScipySolver):
+        def factorize(self, matrix, single=False):
+            keys.append(pattern_key(sp.csr_matrix(matrix)))
+            return super().factorize(matrix, single)
+
+    register_linear_solver("test-recording-seed", Recording("rcm", mixed_form=True))
+    solver = "simulation.linear_solver='test-recording-seed'"
+    sc = load_scenario(None, ["mesh.preset=paper", "needle.depth_mm=30", solver])
+    seeded = npl.simulate(sc)[0]
+    patterns_seeded = len(set(keys))
+    keys.clear()
+    monkeypatch.setattr(em.EmbeddedInsertion, "path_coupling", lambda self: None)
+    grown = npl.simulate(sc)[0]
+    patterns_grown = len(set(keys))
+    # measured: 3 patterns against 5 (the whole depth with Pardiso: 2 analyses against 8)
+    assert patterns_seeded <= 3 < patterns_grown
+    np.testing.assert_allclose(seeded.targets_final, grown.targets_final, atol=1e-6)

@@ -316,6 +316,53 @@ def test_a_pattern_memory_keeps_the_union_of_the_patterns_and_each_matrix_values
     assert second.has_canonical_format and third.has_canonical_format
 
 
+def test_a_seeded_memory_has_the_seed_from_the_first_matrix_on(rng):
+    """A seed (entries expected later, such as a needle's future couplings) joins every
+    matrix factored through the memory, its leading block in a larger (mixed) one, with the
+    values unchanged: a later matrix whose new entries lie within the seed does not grow the
+    reference pattern (and is not analysed again)."""
+    from needleplan.fem.linsolve import PatternMemory, factorize_free, pattern_key
+
+    def entries(M):
+        M = M.tocoo()
+        return set(zip(M.row.tolist(), M.col.tolist(), strict=True))
+
+    A = laplacian_3d(4, 1.0)  # 64 dofs
+    n = A.shape[0]
+    coupled = sp.csr_matrix(([-0.3, -0.3], ([5, 60], [60, 5])), shape=A.shape)
+    later = (A + coupled).tocsr()  # a coupling that appears later
+    seed = sp.csr_matrix(([1.0, 1.0, 1.0, 1.0], ([5, 60, 7, 9], [60, 5, 9, 7])), shape=A.shape)
+    mem = PatternMemory()
+    mem.seed(seed)
+    seeded = mem.seeded(A.copy())
+    assert entries(seeded) == entries(A) | entries(seed)
+    np.testing.assert_array_equal(seeded.toarray(), A.toarray())
+    mixed = sp.bmat([[A, None], [None, sp.identity(3)]], format="csr")  # 3 more unknowns
+    seeded_mixed = mem.seeded(mixed)
+    assert entries(seeded_mixed) == entries(mixed) | entries(seed)
+    np.testing.assert_array_equal(seeded_mixed.toarray(), mixed.toarray())
+    assert entries(mem.seeded(A[:10, :10].tocsr())) == entries(A[:10, :10])  # smaller: alone
+
+    seen = []
+
+    class Spy(ScipySolver):
+        def factorize(self, matrix, single=False):
+            seen.append(pattern_key(sp.csr_matrix(matrix)))
+            return super().factorize(matrix, single)
+
+    free = np.arange(3, n)
+    for M in (A, later):
+        for memory in (mem, PatternMemory()):
+            b = rng.standard_normal(free.size)
+            x = factorize_free(Spy("rcm"), M, free, memory=memory)(b)
+            np.testing.assert_allclose(x, np.linalg.solve(M.toarray()[np.ix_(free, free)], b))
+    # the seeded memory factored both on one pattern, an unseeded one had to grow
+    assert seen[0] == seen[2] and seen[1] != seen[3]
+    assert mem.growths == 1
+    with pytest.raises(ValueError, match="square"):
+        mem.seed(sp.csr_matrix((3, 4)))
+
+
 def test_auto_hands_its_solver_every_free_block_on_one_pattern(rng):
     """``"auto"`` (the default) reuses analyses as the solver it resolves to: every free set
     reaches that solver as the pinned whole matrix, one pattern (before, AutoSolver hid the

@@ -110,6 +110,34 @@ class EmbeddedInsertion(RunState):
         self.direction = np.zeros(0)  # +1 / -1: the needle's slip relative to a SLIP station
         self.born = 0  # number of shaft stations born (birth positions j * spacing, j >= 1)
         self.cut_weights: sp.csr_matrix | None = None
+        seed = self.path_coupling()
+        if seed is not None:
+            self.patterns.seed(seed)
+
+    def path_coupling(self) -> sp.csr_matrix | None:
+        """Pattern (3n, 3n) of the springs of stations on the straight reference path.
+
+        Stations are born where the tip cuts through, mapped back to the reference
+        configuration: near the straight path from the insertion point to the final depth (the
+        tissue the needle reaches moves little across it). Seeding the run's patterns with
+        their couplings (:meth:`~needleplan.fem.linsolve.PatternMemory.seed`) spares most of
+        the analyses a growing coupling costs. None when the path leaves the tissue (the
+        insertion refuses it when it enters).
+        """
+        step = 0.5 * self.spacing
+        s = np.arange(0.0, self.pose.depth_mm + 0.5 * step, step)
+        centres = self.p + s[:, None] * self.v
+        try:
+            B = abs(mollified_weights(self.reference_locator, centres, self.radius, self.n))
+            if self.normal_radius != self.radius:
+                B = B + abs(
+                    mollified_weights(self.reference_locator, centres, self.normal_radius, self.n)
+                )
+        except ValueError:
+            return None
+        B.data[:] = 1.0
+        nodes = (B.T @ B).tocsr()
+        return sp.kron(nodes, np.ones((3, 3)), format="csr")
 
     # ------------------------------------------------------------------ helpers
     def mean_positions(self, u: Array) -> Array:

@@ -425,6 +425,39 @@ class PatternMemory:
         self.ever_free: OrderedDict[int, NDArray[np.bool_]] = OrderedDict()
         self.reference: OrderedDict[tuple[int, int], sp.csr_matrix] = OrderedDict()
         self.growths = 0  # times a reference pattern grew (or was made)
+        self.expected: sp.csr_matrix | None = None  # entries stored from the start (seed)
+
+    def seed(self, pattern: sp.spmatrix) -> None:
+        """Entries (N, N) that later matrices will have: store them from the first on.
+
+        A simulation that knows where its coupling will grow (the embedded needle's stations
+        along its straight path) seeds the reference patterns with it, so that they need not
+        grow, and be analysed again, as the coupling reaches new entries. Every matrix of
+        :func:`factorize_free` whose leading block is N x N (the mixed form's included) gets
+        these entries as explicit zeros where it has none. Give whole 3 x 3 node blocks, so that
+        the pattern holds in any per-node frames.
+        """
+        P = sp.csr_matrix(pattern, dtype=np.float64)
+        if P.shape[0] != P.shape[1]:
+            raise ValueError(f"a seed pattern must be square, got {P.shape}")
+        P.sum_duplicates()
+        P.data[:] = 1.0
+        self.expected = P
+
+    def seeded(self, M: sp.csr_matrix) -> sp.csr_matrix:
+        """``M`` stored on its pattern plus the seed's (values unchanged, nothing dropped)."""
+        P = self.expected
+        n = M.shape[0]
+        if P is None or M.shape[1] != n or n < P.shape[0]:
+            return M
+        if n > P.shape[0]:  # the leading block of a larger (mixed) matrix
+            P = sp.csr_matrix(
+                (P.data, P.indices, np.r_[P.indptr, np.full(n - P.shape[0], P.nnz)]), shape=M.shape
+            )
+        M = sp.csr_matrix(M)
+        # an imaginary unit on every stored entry of M keeps its entries that are 0 or cancel
+        S = sp.csr_matrix((M.data + 1j, M.indices, M.indptr), shape=M.shape) + 1j * P
+        return sp.csr_matrix((S.data.real.copy(), S.indices, S.indptr), shape=M.shape)
 
     def __repr__(self) -> str:
         return f"PatternMemory(sizes={list(self.ever_free)}, growths={self.growths})"
@@ -575,13 +608,14 @@ def factorize_free(
     s = get_linear_solver(solver)
     free = np.asarray(free, dtype=np.int64)
     single = single and supports_single_precision(s)
+    seeded = memory.seeded if memory is not None and reuses_patterns(s) else sp.csr_matrix
     if parts is not None and prefers_mixed_form(s):
         n = parts.local.shape[0]
         g = parts.weights.size
         free_mixed = np.r_[free, n + np.arange(g)]
-        inner = _factorize_block(s, parts.mixed_matrix(), free_mixed, single, memory)
+        inner = _factorize_block(s, seeded(parts.mixed_matrix()), free_mixed, single, memory)
         return _SchurFactor(inner, free.size, g)
-    return _factorize_block(s, sp.csr_matrix(matrix), free, single, memory)
+    return _factorize_block(s, seeded(sp.csr_matrix(matrix)), free, single, memory)
 
 
 def _factor(s: LinearSolver, A: sp.spmatrix, single: bool) -> Solve:
