@@ -124,15 +124,13 @@ class EmbeddedInsertion(RunState):
         the analyses a growing coupling costs. None when the path leaves the tissue (the
         insertion refuses it when it enters).
         """
-        step = 0.5 * self.spacing
-        s = np.arange(0.0, self.pose.depth_mm + 0.5 * step, step)
+        s = np.arange(0.0, self.pose.depth_mm + 0.25 * self.spacing, 0.5 * self.spacing)
         centres = self.p + s[:, None] * self.v
+        # the larger ball's support holds the smaller's (almost always: what it misses, the
+        # patterns still grow into)
+        radius = max(self.radius, self.normal_radius)
         try:
-            B = abs(mollified_weights(self.reference_locator, centres, self.radius, self.n))
-            if self.normal_radius != self.radius:
-                B = B + abs(
-                    mollified_weights(self.reference_locator, centres, self.normal_radius, self.n)
-                )
+            B = abs(mollified_weights(self.reference_locator, centres, radius, self.n))
         except ValueError:
             return None
         B.data[:] = 1.0
