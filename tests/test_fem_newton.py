@@ -337,6 +337,78 @@ def test_a_single_precision_factor_is_never_reused_as_a_direct_solver():
     np.testing.assert_allclose(again.displacement, ref.displacement, atol=1e-8)
 
 
+def _shear_sequence(options, shears=(1.5, 3.0, 4.5, 6.0)):
+    """Solves of the sheared block in sequence (as needle steps), the factorization carried
+    along: (last displacement, total iterations, total factorizations, last factorization)."""
+    mesh, nodes, vals = sheared_block(shear=1.0)
+    asm = Assembler(mesh.nodes, mesh.tets, NeoHookean(lam=LAM, mu=MU))
+    u, fact, its, facts = None, None, 0, 0
+    for s in shears:
+        res = solve_equilibrium(
+            asm, NodalConstraints.fixed(nodes, s * vals), options=options, u_start=u,
+            factorization=fact,
+        )
+        u, fact = res.displacement, res.take_factorization()
+        its += res.iterations
+        facts += res.factorizations
+    exact = solve_equilibrium(
+        asm, NodalConstraints.fixed(nodes, shears[-1] * vals), options=NewtonOptions(rtol=1e-12)
+    )
+    return u, exact.displacement, its, facts, fact
+
+
+@pytest.mark.parametrize("solver", ["scipy", "pardiso"])
+def test_modified_newton_on_a_single_precision_factor_reaches_the_same_states(solver):
+    """The kept factor of accelerated modified Newton in float32: the same state as with a
+    double-precision factor to solver tolerance, in about as many iterations (a factor's
+    1e-5 error is far below its staleness), and the factor kept is the float32 one."""
+    from needleplan.fem.linsolve import available_linear_solvers
+
+    if solver not in available_linear_solvers():
+        pytest.skip(f"{solver} not installed")
+    runs = {}
+    for single in (False, True):
+        opt = NewtonOptions(
+            rtol=1e-10,
+            reuse_factorization=True,
+            reuse_max_ratio=0.8,
+            anderson_depth=5,
+            linear_solver=solver,
+            modified_single_precision=single,
+        )
+        runs[single] = _shear_sequence(opt)
+    for u, exact, *_ in runs.values():
+        np.testing.assert_allclose(u, exact, atol=1e-8)
+    its_d, its_s = runs[False][2], runs[True][2]
+    assert abs(its_s - its_d) <= 0.15 * its_d
+    assert runs[True][4].single and not runs[False][4].single
+
+
+def test_a_slow_fresh_single_precision_factor_falls_back_to_double():
+    """A float32 factor whose first step converges slowly (here deliberately that of 10 A)
+    makes the solve refactor in double precision, which then converges to the exact state."""
+    from needleplan.fem.linsolve import ScipySolver
+
+    made = []
+
+    class Sloppy(ScipySolver):
+        def factorize(self, matrix, single=False):
+            made.append(single)
+            return super().factorize(10.0 * matrix if single else matrix, single)
+
+    opt = NewtonOptions(
+        rtol=1e-10,
+        reuse_factorization=True,
+        reuse_max_ratio=0.8,
+        anderson_depth=5,
+        linear_solver=Sloppy("rcm"),
+        modified_single_precision=True,
+    )
+    u, exact, _, _, fact = _shear_sequence(opt, shears=(2.0,))
+    np.testing.assert_allclose(u, exact, atol=1e-8)
+    assert made[0] and not made[-1] and not fact.single
+
+
 def test_a_guess_starts_newton_and_a_bad_one_falls_back_to_the_start_state():
     """``u_guess``: from the exact end state Newton stops at once; from a guess nearby it
     needs fewer iterations than from rest; from a guess that inverts elements it falls back

@@ -121,7 +121,11 @@ class InsertionSettings:
     step_mm: float = 1.0
     newton: NewtonOptions = field(
         default_factory=lambda: NewtonOptions(
-            rtol=1e-6, dtol=1e-5, reuse_factorization=True, anderson_depth=5
+            rtol=1e-6,
+            dtol=1e-5,
+            reuse_factorization=True,
+            anderson_depth=5,
+            modified_single_precision=True,
         )
     )
     max_state_iterations: int = 12

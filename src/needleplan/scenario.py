@@ -383,6 +383,9 @@ class SimulationConfig(_Model):
     # modified Newton: Anderson mixing of the last this many steps of a kept factorization
     # (0: off); systems solved by GMRES (krylov_min_dofs and above) do not use it
     newton_anderson_depth: Annotated[int, Field(ge=0, le=50)] = 5
+    # modified Newton: factor the kept tangent in single precision (where the solver can;
+    # same iterations, cheaper factors and solves; double again where a fresh factor is slow)
+    modified_newton_single_precision: bool = True
     max_state_iterations: Annotated[int, Field(ge=1, le=200)] = 12
     pickup_radius_elements: PositiveFloat = 0.75
     friction_length_cap_elements: PositiveFloat = 1.0
@@ -446,6 +449,7 @@ class SimulationConfig(_Model):
                 reuse_factorization=self.modified_newton,
                 reuse_max_ratio=self.newton_reuse_ratio,
                 anderson_depth=self.newton_anderson_depth,
+                modified_single_precision=self.modified_newton_single_precision,
                 krylov_iterations=self.krylov_iterations,
                 krylov_min_dofs=self.krylov_min_dofs,
                 krylov_forcing_max=self.krylov_forcing_max,
