@@ -220,13 +220,14 @@ def test_the_straight_path_seed_spares_the_analyses_of_a_growing_coupling(monkey
 
     register_linear_solver("test-recording-seed", Recording("rcm", mixed_form=True))
     solver = "simulation.linear_solver='test-recording-seed'"
-    sc = load_scenario(None, ["mesh.preset=paper", "needle.depth_mm=30", solver])
+    ratio = "simulation.newton_reuse_ratio=0.6"  # more factorizations: more patterns to share
+    sc = load_scenario(None, ["mesh.preset=paper", "needle.depth_mm=30", ratio, solver])
     seeded = npl.simulate(sc)[0]
     patterns_seeded = len(set(keys))
     keys.clear()
     monkeypatch.setattr(em.EmbeddedInsertion, "path_coupling", lambda self: None)
     grown = npl.simulate(sc)[0]
     patterns_grown = len(set(keys))
-    # measured: 3 patterns against 5 (the whole depth with Pardiso: 2 analyses against 8)
-    assert patterns_seeded <= 3 < patterns_grown
+    # measured: 2 patterns against 4 (the whole depth with Pardiso: 2 analyses against 8)
+    assert patterns_seeded <= 2 < patterns_grown
     np.testing.assert_allclose(seeded.targets_final, grown.targets_final, atol=1e-6)

@@ -233,7 +233,10 @@ def test_results_are_identical_in_a_spawned_worker_process():
     ("model", "extra"),
     [
         ('interaction.model="nodal"', 'material.element="linear_tet"'),
-        ('interaction.model="embedded"', "simulation.krylov_min_dofs=0"),
+        (
+            'interaction.model="embedded"',
+            "simulation.krylov_min_dofs=0;simulation.krylov_iterations=40",
+        ),
     ],
     ids=["nodal-modified-newton", "embedded-newton-krylov"],
 )
@@ -270,7 +273,7 @@ def test_a_kept_factorization_is_freed_before_the_next_is_computed(model, extra)
             "needle.depth_mm=20",
             "simulation.linear_solver='test-tracking'",
             model,
-            extra,
+            *extra.split(";"),
         ],
     )
     result, _ = npl.simulate(sc)
@@ -311,15 +314,16 @@ def test_an_insertion_factors_on_few_patterns_and_depends_on_its_inputs_only():
 
     register_linear_solver("test-recording", Recording("rcm", mixed_form=True))
     register_linear_solver("test-extracted", FunctionSolver(extracted))
-    base = ["mesh.preset=paper", "needle.depth_mm=30"]
+    # the reuse ratio of 16 December: more factorizations, more patterns to share
+    base = ["mesh.preset=paper", "needle.depth_mm=30", "simulation.newton_reuse_ratio=0.6"]
     runs = [
         npl.simulate(load_scenario(None, [*base, f"simulation.linear_solver='{name}'"]))[0]
         for name in ("test-recording", "test-recording", "test-extracted")
     ]
     per_run = len(keys) // 2
     assert per_run >= 8
-    # measured: 8 patterns for 14 factorizations (and for 23 on the whole depth); every
-    # extracted block has a pattern of its own
+    # measured: 2 patterns for 11 factorizations (8 for 14 before the embedded needle seeded
+    # its path's couplings); every extracted block has a pattern of its own
     assert len(set(keys[:per_run])) <= 0.6 * per_run < len(set(plain))
     assert keys[:per_run] == keys[per_run:]  # the second run starts afresh
     np.testing.assert_array_equal(runs[0].displacement, runs[1].displacement)

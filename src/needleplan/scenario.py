@@ -379,7 +379,7 @@ class SimulationConfig(_Model):
     step_mm: Annotated[float, Field(gt=0, le=20, allow_inf_nan=False)] = 1.0
     newton_rtol: Annotated[float, Field(gt=0, lt=1)] = 1e-6
     newton_max_iterations: Annotated[int, Field(ge=1, le=200)] = 60
-    newton_reuse_ratio: Annotated[float, Field(gt=0, lt=1)] = 0.6
+    newton_reuse_ratio: Annotated[float, Field(gt=0, lt=1)] = 0.8
     # modified Newton: Anderson mixing of the last this many steps of a kept factorization
     # (0: off); systems solved by GMRES (krylov_min_dofs and above) do not use it
     newton_anderson_depth: Annotated[int, Field(ge=0, le=50)] = 5
@@ -392,9 +392,10 @@ class SimulationConfig(_Model):
     min_dihedral_deg: Annotated[float, Field(ge=0, lt=60)] = 5.0
     linear_solver: str = "auto"  # "auto" (Pardiso if installed, else scipy), "scipy", "pardiso"
     modified_newton: bool = True  # reuse the factorized tangent while it converges fast
-    # GMRES iterations per Newton solve preconditioned by the kept factorization (0: off),
-    # used on systems of at least krylov_min_dofs free dofs
-    krylov_iterations: Annotated[int, Field(ge=0, le=500)] = 40
+    # GMRES iterations per Newton solve preconditioned by the kept factorization (0: off,
+    # the default: accelerated modified Newton on a single-precision factor is faster; 40 was
+    # the default until 17 December 2026), used on systems of at least krylov_min_dofs dofs
+    krylov_iterations: Annotated[int, Field(ge=0, le=500)] = 0
     krylov_min_dofs: Annotated[int, Field(ge=0)] = 6000
     # the largest relative residual a GMRES solve may leave far from convergence
     krylov_forcing_max: Annotated[float, Field(ge=1e-8, lt=1)] = 1e-2
