@@ -31,7 +31,11 @@ if __name__ == "__main__":
             rep = summarize(
                 run_insertions(
                     None,
-                    ["output.time_series=false", f"simulation.krylov_refactor_after={k}"],
+                    [
+                        "output.time_series=false",
+                        "simulation.krylov_iterations=40",  # GMRES is off by default
+                        f"simulation.krylov_refactor_after={k}",
+                    ],
                     solver,
                     args.repeats,
                 )

@@ -68,7 +68,9 @@ def run(overrides: list[str], track_contact: bool) -> dict[str, Any]:
     try:
         with threadpool_limits(limits=1):
             t0 = time.perf_counter()
-            res, _ = needleplan.simulate(load_scenario(None, overrides))
+            # GMRES is off by default since 17 December 2026
+            sc = load_scenario(None, ["simulation.krylov_iterations=40", *overrides])
+            res, _ = needleplan.simulate(sc)
             wall = time.perf_counter() - t0
     finally:
         newton._Increment.refactor = refactor
