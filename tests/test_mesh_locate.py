@@ -117,3 +117,29 @@ def test_lazy_locator_gives_the_eager_answers_and_inverts_only_what_it_tries(pha
         np.testing.assert_array_equal(u, v)
     assert 0 < lazy._have.sum() < 0.5 * phantom.n_elements
     np.testing.assert_array_equal(lazy._inv[lazy._have], eager._inv[lazy._have])
+
+
+def test_a_lazy_locator_compares_few_points_with_every_centroid(phantom):
+    """A lazy locator asked about a few points (the tip, a station) finds their nearest
+    centroids by comparing with every one, without a k-d tree: the eager locator's answers
+    bitwise, inside and outside; a larger query builds the tree and still agrees."""
+    rng = np.random.default_rng(5)
+    x = phantom.nodes + 0.05 * phantom.nodes[:, [2, 0, 1]]
+    eager = PointLocator(x, phantom.tets)
+    lazy = PointLocator(x, phantom.tets, lazy=True)
+    lo, hi = x.min(axis=0) - 3.0, x.max(axis=0) + 3.0
+    few = rng.uniform(lo, hi, (PointLocator.brute_force_points, 3))
+    a, b = eager.locate_nearest(few), lazy.locate_nearest(few)
+    assert 0 < a[2].sum() < few.shape[0]
+    for u, v in zip(a, b, strict=True):
+        np.testing.assert_array_equal(u, v)
+    assert lazy._tree_value is None
+    # the candidates themselves: the k nearest centroids in order, as the tree gives them
+    dist, cand = lazy._nearest(few, 8)
+    d_ref, c_ref = eager._tree.query(few, k=8)
+    np.testing.assert_array_equal(cand, c_ref)
+    np.testing.assert_allclose(dist, d_ref, rtol=1e-12)
+    many = rng.uniform(lo, hi, (3 * PointLocator.brute_force_points, 3))
+    for u, v in zip(eager.locate_nearest(many), lazy.locate_nearest(many), strict=True):
+        np.testing.assert_array_equal(u, v)
+    assert lazy._tree_value is not None

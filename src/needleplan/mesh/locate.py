@@ -143,9 +143,11 @@ class PointLocator:
         point can still be inside an element not yet tried).
     lazy : bool
         Invert an element's edge matrix only when a query first tries it, instead of all at
-        construction (which also refuses degenerate tets up front). For locators built anew
-        on every deformed configuration and asked about a few points: the same answers,
-        without the cost of inverting every element.
+        construction (which also refuses degenerate tets up front), and build the k-d tree
+        only for a query of more than :attr:`brute_force_points` points (fewer are compared
+        with every centroid). For locators built anew on every deformed configuration and
+        asked about a few points: the same answers, without the cost of inverting every
+        element and building the tree.
 
     Notes
     -----
@@ -154,6 +156,9 @@ class PointLocator:
     closer than the largest such distance in the mesh, so a point outside is settled quickly.
     Memory: one 3 x 3 inverse per element (72 bytes) plus the tree.
     """
+
+    #: a lazy locator compares queries of at most this many points with every centroid
+    brute_force_points = 16
 
     def __init__(
         self, mesh: Any, tets: ArrayLike | None = None, *, k: int = 8, lazy: bool = False
@@ -173,7 +178,7 @@ class PointLocator:
         self.k = max(1, int(k))
         x = nodes_a[tets_a]
         self._centroids = x.mean(axis=1)
-        self._reach = float(np.sqrt(((x - self._centroids[:, None, :]) ** 2).sum(axis=2)).max())
+        self._reach_value: float | None = None
         m = tets_a.shape[0]
         if lazy:
             self._inv = np.zeros((m, 3, 3))
@@ -182,7 +187,41 @@ class PointLocator:
             self._inv = _inverse_edge_matrices(nodes_a, tets_a)
             self._have = np.ones(m, dtype=bool)
         self._origin = x[:, 0, :]
-        self._tree = cKDTree(self._centroids)
+        self._lazy = bool(lazy)
+        self._tree_value: cKDTree | None = None if lazy else cKDTree(self._centroids)
+
+    @property
+    def _reach(self) -> float:
+        """The largest centroid-to-vertex distance of any element, mm (computed once)."""
+        if self._reach_value is None:
+            x = self.nodes[self.tets]
+            r2 = ((x - self._centroids[:, None, :]) ** 2).sum(axis=2)
+            self._reach_value = float(np.sqrt(r2.max()))
+        return self._reach_value
+
+    @property
+    def _tree(self) -> cKDTree:
+        if self._tree_value is None:
+            self._tree_value = cKDTree(self._centroids)
+        return self._tree_value
+
+    def _nearest(
+        self, points: NDArray[np.float64], k: int
+    ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+        """Distances (t, k) mm and indices (t, k) of the k nearest centroids, nearest first."""
+        if self._tree_value is None and points.shape[0] <= self.brute_force_points:
+            d2 = ((self._centroids[None, :, :] - points[:, None, :]) ** 2).sum(axis=2)
+            m = d2.shape[1]
+            if k < m:
+                idx = np.argpartition(d2, k - 1, axis=1)[:, :k]
+            else:
+                idx = np.tile(np.arange(m), (points.shape[0], 1))
+            near = np.take_along_axis(d2, idx, axis=1)
+            order = np.lexsort((idx, near), axis=1)  # by distance, ties by element index
+            idx = np.take_along_axis(idx, order, axis=1)
+            return np.sqrt(np.take_along_axis(near, order, axis=1)), idx
+        dist, cand = self._tree.query(points, k=k)
+        return dist.reshape(points.shape[0], k), cand.reshape(points.shape[0], k)
 
     def _inverses(self, elements: NDArray[np.int64]) -> NDArray[np.float64]:
         """Inverse edge matrices (..., 3, 3) of ``elements`` (...), computed on first use."""
@@ -230,9 +269,7 @@ class PointLocator:
         todo = np.flatnonzero(np.all(np.abs(p) < 1e150, axis=1))
         k = min(self.k, m)
         while todo.size:
-            dist, cand = self._tree.query(p[todo], k=k)
-            dist = dist.reshape(todo.size, k)
-            cand = cand.reshape(todo.size, k)
+            dist, cand = self._nearest(p[todo], k)
             lam = _barycentric_from_inverse(
                 self._inverses(cand), self._origin[cand], p[todo][:, None, :]
             )  # (t, k, 4)
