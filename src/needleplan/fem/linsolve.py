@@ -444,11 +444,21 @@ class PatternMemory:
         P.data[:] = 1.0
         self.expected = P
 
-    def seeded(self, M: sp.csr_matrix) -> sp.csr_matrix:
-        """``M`` stored on its pattern plus the seed's (values unchanged, nothing dropped)."""
+    def seeded(self, M: sp.csr_matrix, keep: NDArray[np.int64] | None = None) -> sp.csr_matrix:
+        """``M`` stored on its pattern plus the seed's (values unchanged, nothing dropped).
+
+        ``keep``: ``M`` is the block ``[keep][:, keep]`` of a matrix whose leading block the
+        seed is; only the first block of each shape needs the seed (its reference pattern then
+        holds it, see :meth:`on_reference_pattern`), so :func:`factorize_free` seeds only that.
+        """
         P = self.expected
         n = M.shape[0]
-        if P is None or M.shape[1] != n or n < P.shape[0]:
+        if P is None or M.shape[1] != n:
+            return M
+        if keep is not None:  # sorted: the seeded dofs first, then any extra unknowns
+            inside = keep[keep < P.shape[0]]
+            P = P[inside][:, inside]
+        if n < P.shape[0]:
             return M
         if n > P.shape[0]:  # the leading block of a larger (mixed) matrix
             P = sp.csr_matrix(
@@ -608,14 +618,13 @@ def factorize_free(
     s = get_linear_solver(solver)
     free = np.asarray(free, dtype=np.int64)
     single = single and supports_single_precision(s)
-    seeded = memory.seeded if memory is not None and reuses_patterns(s) else sp.csr_matrix
     if parts is not None and prefers_mixed_form(s):
         n = parts.local.shape[0]
         g = parts.weights.size
         free_mixed = np.r_[free, n + np.arange(g)]
-        inner = _factorize_block(s, seeded(parts.mixed_matrix()), free_mixed, single, memory)
+        inner = _factorize_block(s, parts.mixed_matrix(), free_mixed, single, memory)
         return _SchurFactor(inner, free.size, g)
-    return _factorize_block(s, seeded(sp.csr_matrix(matrix)), free, single, memory)
+    return _factorize_block(s, sp.csr_matrix(matrix), free, single, memory)
 
 
 def _factor(s: LinearSolver, A: sp.spmatrix, single: bool) -> Solve:
@@ -635,6 +644,8 @@ def _factorize_block(
         n = M.shape[0]
         keep = np.flatnonzero(memory.free_so_far(n, free))
         sub = M[keep][:, keep] if keep.size < n else M
+        if memory.expected is not None and sub.shape not in memory.reference:
+            sub = memory.seeded(sp.csr_matrix(sub), keep)  # the first block of its shape
         inner_free = np.searchsorted(keep, free)
         A = pinned_matrix(sub, inner_free, memory)
         if A is not None:
