@@ -33,7 +33,7 @@ if __name__ == "__main__":
                     None,
                     [
                         "output.time_series=false",
-                        "simulation.krylov_iterations=40",  # GMRES is off by default
+                        "simulation.krylov_min_dofs=0",  # GMRES only on large systems
                         f"simulation.krylov_refactor_after={k}",
                     ],
                     solver,

@@ -68,8 +68,8 @@ def run(overrides: list[str], track_contact: bool) -> dict[str, Any]:
     try:
         with threadpool_limits(limits=1):
             t0 = time.perf_counter()
-            # GMRES is off by default since 17 December 2026
-            sc = load_scenario(None, ["simulation.krylov_iterations=40", *overrides])
+            # GMRES only on large systems by default since 17 December 2026
+            sc = load_scenario(None, ["simulation.krylov_min_dofs=0", *overrides])
             res, _ = needleplan.simulate(sc)
             wall = time.perf_counter() - t0
     finally:

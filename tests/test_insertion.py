@@ -235,7 +235,7 @@ def test_results_are_identical_in_a_spawned_worker_process():
         ('interaction.model="nodal"', 'material.element="linear_tet"'),
         (
             'interaction.model="embedded"',
-            "simulation.krylov_min_dofs=0;simulation.krylov_iterations=40",
+            "simulation.krylov_min_dofs=0",
         ),
     ],
     ids=["nodal-modified-newton", "embedded-newton-krylov"],

@@ -392,11 +392,12 @@ class SimulationConfig(_Model):
     min_dihedral_deg: Annotated[float, Field(ge=0, lt=60)] = 5.0
     linear_solver: str = "auto"  # "auto" (Pardiso if installed, else scipy), "scipy", "pardiso"
     modified_newton: bool = True  # reuse the factorized tangent while it converges fast
-    # GMRES iterations per Newton solve preconditioned by the kept factorization (0: off,
-    # the default: accelerated modified Newton on a single-precision factor is faster; 40 was
-    # the default until 17 December 2026), used on systems of at least krylov_min_dofs dofs
-    krylov_iterations: Annotated[int, Field(ge=0, le=500)] = 0
-    krylov_min_dofs: Annotated[int, Field(ge=0)] = 6000
+    # GMRES iterations per Newton solve preconditioned by the kept factorization (0: off),
+    # used on systems of at least krylov_min_dofs free dofs; below, accelerated modified
+    # Newton on a single-precision factor is faster (measured: 1.6x at 8k and 14k dofs, 1.16x
+    # at 60k; GMRES 1.18x faster at 150k dofs; 6000 until 17 December 2026)
+    krylov_iterations: Annotated[int, Field(ge=0, le=500)] = 40
+    krylov_min_dofs: Annotated[int, Field(ge=0)] = 100_000
     # the largest relative residual a GMRES solve may leave far from convergence
     krylov_forcing_max: Annotated[float, Field(ge=1e-8, lt=1)] = 1e-2
     # refactor once a GMRES solve needed more than this many iterations (stale preconditioner)
