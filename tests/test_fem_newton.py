@@ -216,6 +216,13 @@ def test_modified_newton_reaches_the_same_state_with_fewer_factorizations():
     assert modified.factorizations < modified.iterations
 
 
+def _skip_unless_installed(solver):
+    from needleplan.fem.linsolve import available_linear_solvers
+
+    if solver not in available_linear_solvers():
+        pytest.skip(f"{solver} not installed")
+
+
 def _spring_sequence(options, solves=6):
     """A sequence of solves of a sheared neo-Hookean block, each with a different low-rank
     penalty spring set (as the embedded needle's contact stations) and a larger shear; each
@@ -283,10 +290,7 @@ def test_a_single_precision_preconditioner_reaches_the_same_states(solver):
     tolerance, GMRES iterations within a quarter of the double-precision preconditioner's
     (plus the one or two after each refactorization, whose step GMRES now gives), and still
     fewer factorizations than solves."""
-    from needleplan.fem.linsolve import available_linear_solvers
-
-    if solver not in available_linear_solvers():
-        pytest.skip(f"{solver} not installed")
+    _skip_unless_installed(solver)
     runs = {}
     for single in (False, True):
         opt = NewtonOptions(
@@ -362,10 +366,7 @@ def test_modified_newton_on_a_single_precision_factor_reaches_the_same_states(so
     """The kept factor of accelerated modified Newton in float32: the same state as with a
     double-precision factor to solver tolerance, in about as many iterations (a factor's
     1e-5 error is far below its staleness), and the factor kept is the float32 one."""
-    from needleplan.fem.linsolve import available_linear_solvers
-
-    if solver not in available_linear_solvers():
-        pytest.skip(f"{solver} not installed")
+    _skip_unless_installed(solver)
     runs = {}
     for single in (False, True):
         opt = NewtonOptions(

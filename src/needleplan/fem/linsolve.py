@@ -464,10 +464,7 @@ class PatternMemory:
             P = sp.csr_matrix(
                 (P.data, P.indices, np.r_[P.indptr, np.full(n - P.shape[0], P.nnz)]), shape=M.shape
             )
-        M = sp.csr_matrix(M)
-        # an imaginary unit on every stored entry of M keeps its entries that are 0 or cancel
-        S = sp.csr_matrix((M.data + 1j, M.indices, M.indptr), shape=M.shape) + 1j * P
-        return sp.csr_matrix((S.data.real.copy(), S.indices, S.indptr), shape=M.shape)
+        return _on_union(sp.csr_matrix(M), P)
 
     def __repr__(self) -> str:
         return f"PatternMemory(sizes={list(self.ever_free)}, growths={self.growths})"
@@ -501,17 +498,25 @@ class PatternMemory:
         self.reference.move_to_end(A.shape)
         if np.array_equal(ref.indptr, A.indptr) and np.array_equal(ref.indices, A.indices):
             return A
-        # The union of the two patterns, with A's values on it, by one sparse sum in C: an
-        # imaginary unit on every stored entry of both keeps entries that cancel (or an explicit
-        # zero of A) from being dropped; the real part is A's value, or 0 off its pattern.
-        R = sp.csr_matrix((np.full(ref.nnz, 1j), ref.indices, ref.indptr), shape=A.shape)
-        S = sp.csr_matrix((A.data + 1j, A.indices, A.indptr), shape=A.shape) + R
-        if S.nnz != ref.nnz:  # the reference grows to the union
+        U = _on_union(A, ref)
+        if U.nnz != ref.nnz:  # the reference grows to the union
             self.reference[A.shape] = sp.csr_matrix(
-                (np.zeros(S.nnz), S.indices.copy(), S.indptr.copy()), shape=A.shape
+                (np.zeros(U.nnz), U.indices.copy(), U.indptr.copy()), shape=A.shape
             )
             self.growths += 1
-        return sp.csr_matrix((S.data.real.copy(), S.indices, S.indptr), shape=A.shape)
+        return U
+
+
+def _on_union(A: sp.csr_matrix, P: sp.csr_matrix) -> sp.csr_matrix:
+    """``A``'s values stored on the union of its pattern and ``P``'s (explicit zeros added).
+
+    One sparse sum in C: an imaginary unit on every stored entry of both keeps entries that
+    cancel (or an explicit zero of ``A``) from being dropped; the real part is A's value, or 0
+    off its pattern.
+    """
+    R = sp.csr_matrix((np.full(P.nnz, 1j), P.indices, P.indptr), shape=A.shape)
+    S = sp.csr_matrix((A.data + 1j, A.indices, A.indptr), shape=A.shape) + R
+    return sp.csr_matrix((S.data.real.copy(), S.indices, S.indptr), shape=A.shape)
 
 
 def pinned_matrix(

@@ -223,10 +223,10 @@ class _Increment:
         self.krylov_iterations = 0
         self.stale = False  # the kept factorization needed many GMRES iterations last time
         self.krylov = options.krylov and self.free.size >= options.krylov_min_dofs
+        # modified Newton: the kept factor solves directly (no GMRES), on forces only
+        self.modified = options.reuse_factorization and not self.krylov
         # single precision for the kept factor of modified Newton (see NewtonOptions)
-        self.modified_single = (
-            options.modified_single_precision and options.reuse_factorization and not self.krylov
-        )
+        self.modified_single = options.modified_single_precision and self.modified
         self.fresh_single = False  # the last step came from a fresh single-precision factor
         if self.fact is not None and not self.krylov and self.fact.single:
             if not self.modified_single:  # a preconditioner cannot serve as a direct solver
@@ -242,7 +242,7 @@ class _Increment:
         # Anderson mixing of the kept factorization's steps (None: not accelerated)
         self.mixing = (
             AndersonMixing(options.anderson_depth)
-            if options.anderson_depth and options.reuse_factorization and not self.krylov
+            if options.anderson_depth and self.modified
             else None
         )
 
@@ -252,7 +252,7 @@ class _Increment:
 
     def evaluate(self, u: Array) -> tuple[Array, sp.csr_matrix | None]:
         """Internal force and (unless only forces are needed) tangent at u."""
-        if self.opt.reuse_factorization and not self.krylov:
+        if self.modified:
             return self.asm.internal_force(u), None
         return self.tangent(u)
 

@@ -187,7 +187,6 @@ class PointLocator:
             self._inv = _inverse_edge_matrices(nodes_a, tets_a)
             self._have = np.ones(m, dtype=bool)
         self._origin = x[:, 0, :]
-        self._lazy = bool(lazy)
         self._tree_value: cKDTree | None = None if lazy else cKDTree(self._centroids)
 
     @property
