@@ -12,7 +12,7 @@ import pytest
 
 from conftest import FAST_EMBEDDED as FAST
 from needleplan.embedded import contact_lengths
-from needleplan.fem.mollifier import ball_quadrature, mollified_weights
+from needleplan.fem.mollifier import ball_quadrature, ball_support_pattern, mollified_weights
 from needleplan.insertion import InsertionError, InsertionSettings, simulate_insertion
 from needleplan.mesh.locate import PointLocator
 from needleplan.needle import NeedlePose, StickSlipLaw
@@ -54,6 +54,44 @@ def test_mollified_weights_reproduce_linear_fields(problem):
     A = np.array([[1.0, 0.2, -0.3], [0.1, 0.9, 0.4], [0.0, -0.5, 1.2]])
     field = mesh.nodes @ A.T + np.array([1.0, 2.0, 3.0])
     np.testing.assert_allclose(W @ field, centres @ A.T + np.array([1.0, 2.0, 3.0]), atol=1e-9)
+
+
+def test_ball_support_pattern_is_the_weights_pattern_on_the_lattice_and_local_off_it(problem):
+    """Balls centred on the shared lattice reach exactly the nodes of their own quadrature; off
+    it, every node a row holds lies within the radius plus one element of its centre, and
+    overlapping balls are located through a shared, much smaller set of points."""
+    mesh = problem.tissue.mesh
+    loc = PointLocator(mesh.nodes, mesh.tets)
+    r = 3.0
+    h = r / 3
+    on = h * np.array([[27.0, 24.0, 18.0], [18.0, 12.0, 15.0], [24.0, 21.0, 12.0]])
+    B = ball_support_pattern(loc, on, r, mesh.n_nodes)
+    W = mollified_weights(loc, on, r, mesh.n_nodes)
+    offsets = ball_quadrature(r)[0]
+    for j in range(on.shape[0]):
+        elem, _, inside = loc.locate_nearest(on[j] + offsets)
+        np.testing.assert_array_equal(B[j].indices, np.unique(mesh.tets[elem[inside]]))
+        assert set(W[j].indices) <= set(B[j].indices)  # W leaves out zero weights only
+    # off the lattice: centres every 0.25 mm along a line
+    s = np.arange(0.0, 20.0, 0.25)
+    centres = np.array([40.0, 30.0, 10.0]) + s[:, None] * np.array([0.0, 0.6, 0.8])
+    located = []
+    original = loc.locate_nearest
+
+    def recording(points, tol=1e-9):
+        located.append(len(points))
+        return original(points, tol)
+
+    loc.locate_nearest = recording
+    B = ball_support_pattern(loc, centres, r, mesh.n_nodes)
+    q = ball_quadrature(r)[0].shape[0]
+    assert located[0] < centres.shape[0] * q / 10
+    x = mesh.nodes[mesh.tets]
+    diameter = np.linalg.norm(x[:, :, None, :] - x[:, None, :, :], axis=-1).max()
+    rows = np.repeat(np.arange(centres.shape[0]), np.diff(B.indptr))
+    dist = np.linalg.norm(mesh.nodes[B.indices] - centres[rows], axis=1)
+    assert dist.max() <= r + h + diameter
+    assert np.all(np.diff(B.indptr) > 0)
 
 
 @pytest.fixture(scope="module")

@@ -143,3 +143,48 @@ def test_a_lazy_locator_compares_few_points_with_every_centroid(phantom):
     for u, v in zip(eager.locate_nearest(many), lazy.locate_nearest(many), strict=True):
         np.testing.assert_array_equal(u, v)
     assert lazy._tree_value is not None
+
+
+def test_locating_in_the_displaced_mesh_through_the_reference_one(phantom, locator, monkeypatch):
+    """``locate_displaced`` gives the answers of a locator built on the displaced mesh: points
+    strictly inside known displaced elements are found in them with their barycentrics, and
+    map back to the reference points those barycentrics give, without searching the whole
+    displaced mesh; points outside it get that search's answers bitwise."""
+    X = phantom.nodes
+    c = X.mean(axis=0)
+    # a smooth, strongly non-affine displacement (gradient up to about 0.5), up to 8 mm
+    u = 8.0 * np.exp(-(((X - c) / 15.0) ** 2).sum(axis=1))[:, None] * np.array([0.6, 0.0, 0.8])
+    x = X + u
+    elements, bary, points = _known_points(phantom, 300, seed=7)
+    points = np.einsum("pj,pjk->pk", bary, x[phantom.tets[elements]])
+    built = []
+    original_init = PointLocator.__init__
+
+    def counting_init(self, *args, **kwargs):
+        built.append(1)
+        original_init(self, *args, **kwargs)
+
+    monkeypatch.setattr(PointLocator, "__init__", counting_init)
+    el, b, inside = locator.locate_displaced(u, points)
+    assert not built  # the fixed point settled every point
+    assert inside.all()
+    np.testing.assert_array_equal(el, elements)
+    np.testing.assert_allclose(b, bary, rtol=0, atol=1e-10)
+    monkeypatch.setattr(PointLocator, "__init__", original_init)
+    # outside the displaced mesh (beyond its faces): the whole search's answers
+    rng = np.random.default_rng(8)
+    lo, hi = x.min(axis=0) - 3.0, x.max(axis=0) + 3.0
+    pts = rng.uniform(lo, hi, (60, 3))
+    full = PointLocator(x, phantom.tets)
+    a = full.locate_nearest(pts)
+    d = locator.locate_displaced(u, pts)
+    assert 0 < a[2].sum() < pts.shape[0]
+    np.testing.assert_array_equal(a[2], d[2])
+    out = ~a[2]
+    for p_, q_ in zip(a, d, strict=True):
+        np.testing.assert_array_equal(p_[out], q_[out])
+    # inside points of the random set: the same displaced point from the element found
+    ins = a[2]
+    np.testing.assert_allclose(
+        np.einsum("pj,pjk->pk", d[1][ins], x[phantom.tets[d[0][ins]]]), pts[ins], atol=1e-9
+    )

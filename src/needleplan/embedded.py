@@ -40,7 +40,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from needleplan.fem.augmented import AugmentedAssembler
 from needleplan.fem.memo import LastEvaluation
-from needleplan.fem.mollifier import mollified_weights
+from needleplan.fem.mollifier import ball_support_pattern, mollified_weights
 from needleplan.fem.newton import solve_equilibrium
 from needleplan.insertion import (
     InsertionError,
@@ -129,11 +129,9 @@ class EmbeddedInsertion(RunState):
         # the larger ball's support holds the smaller's (almost always: what it misses, the
         # patterns still grow into)
         radius = max(self.radius, self.normal_radius)
-        try:
-            B = abs(mollified_weights(self.reference_locator, centres, radius, self.n))
-        except ValueError:
+        B = ball_support_pattern(self.reference_locator, centres, radius, self.n)
+        if np.any(np.diff(B.indptr) == 0):
             return None
-        B.data[:] = 1.0
         nodes = (B.T @ B).tocsr()
         return sp.kron(nodes, np.ones((3, 3)), format="csr")
 
@@ -163,9 +161,9 @@ class EmbeddedInsertion(RunState):
         fine mesh the tip can lie just outside the resolved surface while it is physically in
         the cut. Farther out, an InsertionError is raised unless ``skip_outside``.
         """
-        x = self.X + (self.u if u is None else u)
-        loc = PointLocator(x, self.tets, lazy=True)
-        elem, bary, inside = loc.locate_nearest(points, tol=1e-9)
+        u = self.u if u is None else u
+        x = self.X + u
+        elem, bary, inside = self.reference_locator.locate_displaced(u, points, tol=1e-9)
         if not inside.all():
             out = np.flatnonzero(~inside)
             clamped = np.clip(bary[out], 0.0, None)

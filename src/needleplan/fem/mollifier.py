@@ -74,3 +74,36 @@ def mollified_weights(
     return sp.csr_matrix(
         (vals[keep], (rows[keep], cols[keep])), shape=(c.shape[0], n_nodes)
     )  # duplicates are summed
+
+
+def ball_support_pattern(
+    locator: PointLocator,
+    centres: Array,
+    radius: float,
+    n_nodes: int,
+    per_radius: int = LATTICE_PER_RADIUS,
+) -> sp.csr_matrix:
+    """Pattern (k, n) (ones) of the nodes the balls of ``radius`` at ``centres`` (k, 3) mm reach.
+
+    A cheap stand-in for the pattern of :func:`mollified_weights` over many overlapping balls:
+    each ball's quadrature points are rounded to one global cubic lattice of the quadrature's
+    spacing (``radius / per_radius``), so that overlapping balls share their lattice points and
+    each point is located once (for balls every 0.25 mm of radius 5 mm, about 20 times fewer
+    points). Row j holds the nodes of the elements that hold ball j's lattice points; it is
+    close to, not equal to, the pattern of ball j's own weights (its lattice is offset), which
+    is all a pattern hint (:meth:`~needleplan.fem.linsolve.PatternMemory.seed`) needs. A row
+    is empty when its ball's lattice points all lie outside the mesh. Deterministic.
+    """
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+    offsets, _ = ball_quadrature(radius, per_radius)
+    h = radius / per_radius
+    index = np.rint((c[:, None, :] + offsets[None, :, :]) / h).astype(np.int64).reshape(-1, 3)
+    lattice, which = np.unique(index, axis=0, return_inverse=True)
+    elem, _, inside = locator.locate_nearest(lattice * h, tol=1e-9)
+    which = which.reshape(-1)
+    hit = inside[which]
+    rows = np.repeat(np.repeat(np.arange(c.shape[0]), offsets.shape[0])[hit], 4)
+    cols = locator.tets[elem[which[hit]]].reshape(-1)
+    B = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(c.shape[0], n_nodes))
+    B.data[:] = 1.0
+    return B

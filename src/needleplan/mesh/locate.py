@@ -284,10 +284,78 @@ class PointLocator:
             bary[upd] = lam[rows, j][better]
             best[upd] = score[better]
             inside[todo[found]] = True
+            if found.all() or k >= m:
+                break
             # Widen only where an untried element could still contain the point.
-            more = ~found & (dist[:, -1] <= self._reach) & (k < m)
+            more = ~found & (dist[:, -1] <= self._reach)
             todo = todo[more]
             k = min(2 * k, m)
+        return elements, bary, inside
+
+    def locate_displaced(
+        self, displacement: ArrayLike, points: ArrayLike, tol: float = 1e-9, iterations: int = 8
+    ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.bool_]]:
+        """:meth:`locate_nearest` in the displaced configuration ``nodes + displacement``.
+
+        Parameters
+        ----------
+        displacement : array_like, shape (n, 3)
+            Nodal displacements u, mm.
+        points : array_like, shape (p, 3)
+            Query points in the displaced configuration, mm.
+        tol : float
+            As in :meth:`locate_nearest`.
+        iterations : int
+            Fixed-point iterations tried before the whole displaced mesh is searched.
+
+        Returns
+        -------
+        elements, bary, inside
+            As :meth:`locate_nearest` returns them for a locator of the displaced mesh:
+            barycentric coordinates in the displaced element.
+
+        Notes
+        -----
+        The reference point X of a displaced point p solves ``X + u(X) = p``; the fixed point
+        ``X <- p - u(X)`` (u interpolated in this, the reference, mesh) converges where the
+        displacement gradient is below 1, and each guess is verified in the displaced mesh: a
+        point is taken from the element of its guess only when it lies in that element as
+        displaced. So a few points in a large mesh cost a few reference look-ups instead of
+        a search of the whole displaced mesh; points not settled so (outside the displaced
+        mesh, or where the mapping folds) get that whole search.
+        """
+        u = np.asarray(displacement, dtype=np.float64).reshape(self.nodes.shape)
+        p = _as_points(points)
+        n_p = p.shape[0]
+        elements = np.zeros(n_p, dtype=np.int64)
+        bary = np.zeros((n_p, 4))
+        inside = np.zeros(n_p, dtype=bool)
+        todo = np.flatnonzero(np.all(np.abs(p) < 1e150, axis=1))
+        guess = p[todo].copy()
+        for _ in range(max(0, int(iterations))):
+            if not todo.size:
+                break
+            el, lam, _ = self.locate_nearest(guess, tol)
+            t = self.tets[el]  # (t, 4)
+            x = self.nodes[t] + u[t]  # the guessed elements, displaced (t, 4, 3)
+            edges = np.transpose(x[:, 1:, :] - x[:, :1, :], (0, 2, 1))
+            det = np.linalg.det(edges)
+            ok = np.abs(det) > 0
+            lam_d = np.zeros((todo.size, 4))
+            if ok.any():
+                lam_d[ok] = _barycentric_from_inverse(
+                    np.linalg.inv(edges[ok]), x[ok, 0, :], p[todo[ok]]
+                )
+            ok &= lam_d.min(axis=1) >= -tol
+            done = todo[ok]
+            elements[done], bary[done], inside[done] = el[ok], lam_d[ok], True
+            # the next guess: p minus the displacement at the guess
+            u_guess = np.einsum("pa,pai->pi", lam[~ok], u[t[~ok]])
+            todo, guess = todo[~ok], p[todo[~ok]] - u_guess
+        if todo.size:
+            rest = PointLocator(self.nodes + u, self.tets, k=self.k, lazy=True)
+            el, lam, ins = rest.locate_nearest(p[todo], tol)
+            elements[todo], bary[todo], inside[todo] = el, lam, ins
         return elements, bary, inside
 
     def locate(
