@@ -269,3 +269,46 @@ def test_the_straight_path_seed_spares_the_analyses_of_a_growing_coupling(monkey
     # measured: 2 patterns against 4 (the whole depth with Pardiso: 2 analyses against 8)
     assert patterns_seeded <= 2 < patterns_grown
     np.testing.assert_allclose(seeded.targets_final, grown.targets_final, atol=1e-6)
+
+
+def test_changed_springs_correct_the_kept_factor_instead_of_staling_it(monkeypatch):
+    """The stations' springs are named rank-one terms that assemble the coupling matrix; with
+    the kept factor corrected for the terms changed since it was factored (Woodbury), an
+    insertion refactors less often and ends in the same state to solver tolerance."""
+    import scipy.sparse as sp
+
+    import needleplan as npl
+    import needleplan.embedded as em
+    from needleplan.fem.linsolve import ScipySolver, register_linear_solver
+
+    seen: list[tuple[sp.csr_matrix, object]] = []
+    original = em.EmbeddedInsertion.coupling
+
+    def recording(self, depth, shares):
+        out = original(self, depth, shares)
+        if len(seen) < 40:
+            seen.append((out[0], out[3]))
+        return out
+
+    count = [0]
+
+    class Counting(ScipySolver):
+        def factorize(self, matrix, single=False):
+            count[0] += 1
+            return super().factorize(matrix, single)
+
+    register_linear_solver("test-counting-lowrank", Counting("rcm", mixed_form=True))
+    solver = "simulation.linear_solver='test-counting-lowrank'"
+    base = ["mesh.preset=paper", "needle.depth_mm=30", solver]
+    monkeypatch.setattr(em.EmbeddedInsertion, "coupling", recording)
+    corrected = npl.simulate(load_scenario(None, base))[0]
+    monkeypatch.setattr(em.EmbeddedInsertion, "coupling", original)
+    with_terms = count[0]
+    count[0] = 0
+    stale = npl.simulate(load_scenario(None, [*base, "simulation.newton_low_rank_terms=0"]))[0]
+    for A, terms in seen:
+        assert A.nnz == 0 or abs(terms.matrix() - A).max() <= 1e-12 * abs(A).max()
+    assert max(t.rank for _, t in seen) > 0
+    # measured: 4 factorizations against 9, targets equal to 3.4e-7 mm
+    assert with_terms < count[0]
+    np.testing.assert_allclose(corrected.targets_final, stale.targets_final, atol=1e-5)

@@ -314,8 +314,14 @@ def test_an_insertion_factors_on_few_patterns_and_depends_on_its_inputs_only():
 
     register_linear_solver("test-recording", Recording("rcm", mixed_form=True))
     register_linear_solver("test-extracted", FunctionSolver(extracted))
-    # the reuse ratio of 16 December: more factorizations, more patterns to share
-    base = ["mesh.preset=paper", "needle.depth_mm=30", "simulation.newton_reuse_ratio=0.6"]
+    # the reuse ratio of 16 December and no low-rank corrections: more factorizations, more
+    # patterns to share
+    base = [
+        "mesh.preset=paper",
+        "needle.depth_mm=30",
+        "simulation.newton_reuse_ratio=0.6",
+        "simulation.newton_low_rank_terms=0",
+    ]
     runs = [
         npl.simulate(load_scenario(None, [*base, f"simulation.linear_solver='{name}'"]))[0]
         for name in ("test-recording", "test-recording", "test-extracted")

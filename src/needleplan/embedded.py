@@ -39,6 +39,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from needleplan.fem.augmented import AugmentedAssembler
+from needleplan.fem.lowrank import LowRankTerms
 from needleplan.fem.memo import LastEvaluation
 from needleplan.fem.mollifier import ball_support_pattern, mollified_weights
 from needleplan.fem.newton import solve_equilibrium
@@ -94,6 +95,8 @@ class EmbeddedInsertion(RunState):
         self.asm = LastEvaluation(self.asm)
         self.u_prev = np.zeros((self.n, 3))  # displacement one step earlier (predictor)
         self.Q = np.eye(3) - np.outer(self.v, self.v)
+        # an orthonormal basis (3, 2) of the needle's normal plane: Q = sum of its outer products
+        self.normal_basis = np.linalg.svd(self.v[None, :])[2][1:].T
         self.radius = settings.contact_radius_mm
         r_n = settings.normal_contact_radius_mm
         self.normal_radius = self.radius if r_n is None else r_n
@@ -226,8 +229,16 @@ class EmbeddedInsertion(RunState):
                 f"the insertion point {self.p.tolist()} mm is not on the tissue: {exc}"
             ) from exc
 
-    def coupling(self, depth: float, shares: Array) -> tuple[sp.csr_matrix, Array, Array]:
-        """Penalty matrix A (3n, 3n), offset b (3n,) and dead loads (n, 3) for the states."""
+    def coupling(
+        self, depth: float, shares: Array
+    ) -> tuple[sp.csr_matrix, Array, Array, LowRankTerms]:
+        """Penalty matrix A (3n, 3n), offset b (3n,), dead loads (n, 3) and A's named terms.
+
+        ``A = k sum_j (w_j (x) v)(w_j (x) v)^T`` over held stations (axial ball) plus
+        ``k sum_j sum_q (wn_j (x) q)(wn_j (x) q)^T`` over held and slipping stations (normal
+        ball, q the normal basis): the terms are keyed ``3 j`` (axial) and ``3 j + 1``,
+        ``3 j + 2`` (normal) for station j, whose weights never change once it is born.
+        """
         k = self.state.size
         held3 = (self.state == NodeState.STUCK) | (self.state == NodeState.TIP)
         slip = self.state == NodeState.SLIP
@@ -237,11 +248,21 @@ class EmbeddedInsertion(RunState):
         anchor = np.where(self.state == NodeState.TIP, depth, self.anchor)
         goal = self.p + anchor[:, None] * self.v  # (k, 3)
         # axial rows on the contact ball (held stations), normal rows on the normal ball
-        for sel, W, P in ((held3, self.W, self.P_axial), (held3 | slip, self.Wn, self.Q)):
+        keys: list[Array] = []
+        columns: list[sp.csc_matrix] = []
+        for sel, W, P, basis in (
+            (held3, self.W, self.P_axial, self.v[:, None]),
+            (held3 | slip, self.Wn, self.Q, self.normal_basis),
+        ):
             if not sel.any():
                 continue
-            Ws = W[np.flatnonzero(sel)]
+            stations = np.flatnonzero(sel)
+            Ws = W[stations]
             A = A + self.k_station * sp.kron(Ws.T @ Ws, P, format="csr")
+            first = 0 if basis.shape[1] == 1 else 1
+            for q in range(basis.shape[1]):
+                keys.append(3 * stations + first + q)
+                columns.append(sp.kron(Ws.T, basis[:, q : q + 1], format="csc"))
             # b = k sum_j w_j (x) P (goal_j - W_j X)
             rhs = (goal[sel] - Ws @ self.X) @ P.T  # (s, 3)
             b += self.k_station * (Ws.T @ rhs).reshape(-1)
@@ -251,7 +272,12 @@ class EmbeddedInsertion(RunState):
         if self.punctured and self.cut_weights is not None and self.law.cutting_N > 0:
             forces += self.cut_weights.T @ (self.law.cutting_N * self.v[None, :])
         assert k == self.W.shape[0]
-        return A.tocsr(), b, np.asarray(forces)
+        terms = LowRankTerms(
+            np.concatenate(keys) if keys else np.zeros(0, dtype=np.int64),
+            sp.hstack(columns, format="csc") if columns else sp.csc_matrix((3 * self.n, 0)),
+            np.full(sum(c.shape[1] for c in columns), self.k_station),
+        )
+        return A.tocsr(), b, np.asarray(forces), terms
 
     def shares(self, u: Array, depth: float) -> Array:
         """Shares (k,) mm of the embedded length of the stations on the needle (0 off it)."""
@@ -309,8 +335,8 @@ class EmbeddedInsertion(RunState):
         shares_used = self.shares(predicted, depth)  # first taken in the predicted configuration
         previous: tuple[Array, Array] | None = None  # (shares used, shares found) last pass
         for passes in range(1, st.max_state_iterations + 1):  # noqa: B007
-            A, b, forces = self.coupling(depth, shares_used)
-            asm = AugmentedAssembler(self.asm, A, b)
+            A, b, forces, terms = self.coupling(depth, shares_used)
+            asm = AugmentedAssembler(self.asm, A, b, terms)
             eq = solve_equilibrium(
                 asm,
                 self.supports,

@@ -126,6 +126,7 @@ class InsertionSettings:
             reuse_factorization=True,
             anderson_depth=5,
             modified_single_precision=True,
+            max_low_rank_terms=64,
         )
     )
     max_state_iterations: int = 12

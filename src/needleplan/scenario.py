@@ -386,6 +386,10 @@ class SimulationConfig(_Model):
     # modified Newton: factor the kept tangent in single precision (where the solver can;
     # same iterations, cheaper factors and solves; double again where a fresh factor is slow)
     modified_newton_single_precision: bool = True
+    # modified Newton: correct a kept factor exactly (Woodbury) for up to this many changed
+    # needle springs (embedded needle: stations born, stuck or released) instead of letting it
+    # go stale (0: off)
+    newton_low_rank_terms: Annotated[int, Field(ge=0, le=1000)] = 64
     max_state_iterations: Annotated[int, Field(ge=1, le=200)] = 12
     pickup_radius_elements: PositiveFloat = 0.75
     friction_length_cap_elements: PositiveFloat = 1.0
@@ -452,6 +456,7 @@ class SimulationConfig(_Model):
                 reuse_max_ratio=self.newton_reuse_ratio,
                 anderson_depth=self.newton_anderson_depth,
                 modified_single_precision=self.modified_newton_single_precision,
+                max_low_rank_terms=self.newton_low_rank_terms,
                 krylov_iterations=self.krylov_iterations,
                 krylov_min_dofs=self.krylov_min_dofs,
                 krylov_forcing_max=self.krylov_forcing_max,

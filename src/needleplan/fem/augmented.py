@@ -5,6 +5,11 @@ symmetric positive semi-definite ``A`` (3n, 3n) N/mm and ``b`` (3n,) N: internal
 ``f_base(u) + A u - b`` and tangent ``K_base(u) + A``. It is what couples the tissue to a rigid
 body through penalty springs on linear functionals of the displacement (mollified point
 positions, for example); the FEM core knows nothing of what the springs stand for.
+
+``terms`` (optional) names ``A`` as a sum of rank-one terms
+(:class:`~needleplan.fem.lowrank.LowRankTerms`, ``A = terms.matrix()``), so that a factor kept
+from another set of springs can be corrected for the difference instead of refactored
+(:attr:`needleplan.fem.newton.NewtonOptions.max_low_rank_terms`).
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from needleplan.fem.condensed import attach_parts, condensed_parts, force_and_tangent, is_summed
+from needleplan.fem.lowrank import LowRankTerms
 
 Array = NDArray[np.float64]
 
@@ -21,9 +27,12 @@ Array = NDArray[np.float64]
 class AugmentedAssembler:
     """Wraps an assembler (same interface) and adds ``1/2 u^T A u - b^T u``."""
 
-    def __init__(self, base, matrix: sp.spmatrix, offset: Array) -> None:
+    def __init__(
+        self, base, matrix: sp.spmatrix, offset: Array, terms: LowRankTerms | None = None
+    ) -> None:
         self.base = base
         self.A = sp.csr_matrix(matrix)
+        self.low_rank_terms = terms
         self.b = np.asarray(offset, dtype=np.float64).reshape(-1)
         if self.A.shape != (base.n_dofs, base.n_dofs) or self.b.size != base.n_dofs:
             raise ValueError("matrix must be (3n, 3n) and offset (3n,)")

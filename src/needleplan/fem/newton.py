@@ -38,6 +38,7 @@ from needleplan.fem.linsolve import (
     factorize_free,
     prefers_mixed_form,
 )
+from needleplan.fem.lowrank import CorrectedSolve, LowRankTerms
 
 Array = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -101,6 +102,13 @@ class NewtonOptions:
         the first iteration of a fresh single-precision factor converges slowly (its residual
         ratio exceeds ``reuse_max_ratio``), the solve refactors in double precision from then
         on.
+    max_low_rank_terms : with ``reuse_factorization`` and without GMRES, an assembler that names
+        the rank-one terms of a penalty coupling (a ``low_rank_terms`` attribute,
+        :class:`~needleplan.fem.lowrank.LowRankTerms`: the embedded needle's springs) has a
+        kept factor corrected exactly for the terms that changed since it was factored
+        (Woodbury, :class:`~needleplan.fem.lowrank.CorrectedSolve`: one solve per new term),
+        as long as at most this many changed (0: off). Springs added or released between
+        steps then no longer make the kept factor slow; the material's tangent still ages.
     """
 
     rtol: float = 1e-10
@@ -119,6 +127,7 @@ class NewtonOptions:
     krylov_single_precision: bool = True
     anderson_depth: int = 0
     modified_single_precision: bool = False
+    max_low_rank_terms: int = 0
 
     def __post_init__(self) -> None:
         if not (self.rtol > 0 and self.dtol > 0 and self.atol >= 0):
@@ -127,8 +136,8 @@ class NewtonOptions:
             raise ValueError("iteration limits must be non-negative (max_iterations >= 1)")
         if not 1e-8 <= self.krylov_forcing_max < 1:
             raise ValueError("krylov_forcing_max must be in [1e-8, 1)")
-        if self.anderson_depth < 0:
-            raise ValueError("anderson_depth must be >= 0")
+        if self.anderson_depth < 0 or self.max_low_rank_terms < 0:
+            raise ValueError("anderson_depth and max_low_rank_terms must be >= 0")
         if self.krylov_iterations < 0 or self.krylov_refactor_after < 1 or self.krylov_min_dofs < 0:
             raise ValueError(
                 "krylov_iterations and krylov_min_dofs must be >= 0, krylov_refactor_after >= 1"
@@ -147,6 +156,10 @@ class Factorization:
     key: bytes
     solve: object
     K_fp: sp.csr_matrix
+    #: the assembler's named low-rank terms the factored tangent held (None: none named)
+    terms: LowRankTerms | None = None
+    #: K0^-1 c of the terms corrections have needed so far, by key (shared by them)
+    solved_terms: dict[int, Array] = field(default_factory=dict)
 
     @property
     def single(self) -> bool:
@@ -236,6 +249,10 @@ class _Increment:
         self.mixed = prefers_mixed_form(options.linear_solver)
         self.unsummed = self.mixed and bool(getattr(assembler, "condensed_tangent", False))
         self.history: list[float] = []
+        # the kept factor corrected for the coupling terms changed since (None: as it is)
+        self.correction: tuple[CorrectedSolve, Array, Array] | None = None
+        if self.fact is not None and self.modified and options.max_low_rank_terms:
+            self.correction = self._low_rank_correction()
         # Residuals below this are round-off (forces of strain ~1e-13 in double precision).
         self.roundoff = 1e3 * np.finfo(float).eps * assembler.force_scale
         self.size = float(np.ptp(assembler.reference_nodes, axis=0).max())
@@ -245,6 +262,50 @@ class _Increment:
             if options.anderson_depth and self.modified
             else None
         )
+
+    def _low_rank_correction(self) -> tuple[CorrectedSolve, Array, Array] | None:
+        """The kept factor's Woodbury correction for the assembler's changed low-rank terms.
+
+        Returns the corrected solve on the free dofs and the changed terms' columns on the
+        prescribed dofs (p, r) and weights (r,) (for the prescribed-column block), or None
+        when nothing changed, too much did, or the correction is ill-conditioned.
+        """
+        assert self.fact is not None
+        now = getattr(self.asm, "low_rank_terms", None)
+        then = self.fact.terms
+        if now is None or then is None or self.fact.solve is None:
+            return None
+        diff = now.minus(then)
+        if diff.rank == 0 or diff.rank > self.opt.max_low_rank_terms:
+            return None
+        U = diff.columns if self.T is None else (self.T.T @ diff.columns)
+        U = sp.csr_matrix(U)
+        corrected = CorrectedSolve(
+            self.fact.solve,  # type: ignore[arg-type]
+            U[self.free].toarray(),
+            diff.weights,
+            diff.keys,
+            self.fact.solved_terms,
+        )
+        if not corrected.ok:
+            return None
+        return corrected, U[self.pd].toarray(), diff.weights
+
+    def _solve_kept(self, rhs: Array) -> Array:
+        """The kept factor's solve on the free dofs, corrected for changed terms if any."""
+        assert self.fact is not None
+        if self.correction is not None:
+            return self.correction[0](rhs)
+        return self.fact.solve(rhs)  # type: ignore[operator, no-any-return]
+
+    def _prescribed_columns(self, gap: Array) -> Array:
+        """``K_fp @ gap``: the free rows' response to the prescribed increments (corrected)."""
+        assert self.fact is not None
+        out = self.fact.K_fp @ gap
+        if self.correction is not None:
+            corrected, U_p, weights = self.correction
+            out = out + corrected.columns @ (weights * (U_p.T @ gap))
+        return out
 
     def tangent(self, u: Array) -> tuple[Array, sp.csr_matrix]:
         """Internal force and tangent at u (the coupling unsummed when the solver allows)."""
@@ -274,6 +335,7 @@ class _Increment:
             K_loc = parts.local
             K_fp = parts.block(self.free, self.pd)
         self.fact = None  # free the old factorization before computing the next
+        self.correction = None
         if self.mixing is not None:
             self.mixing.reset()  # the fixed-point map changes with the factor
         solve = None
@@ -281,7 +343,7 @@ class _Increment:
             solve = factorize_free(
                 self.opt.linear_solver, K_loc, self.free, parts, single, self.patterns
             )
-        self.fact = Factorization(self.key, solve, K_fp)
+        self.fact = Factorization(self.key, solve, K_fp, getattr(self.asm, "low_rank_terms", None))
         self.factorizations += 1
         return K
 
@@ -377,10 +439,10 @@ class _Increment:
                 assert self.fact is not None
                 rhs = -r_f
                 if self.pd.size:
-                    rhs = rhs - self.fact.K_fp @ gap
+                    rhs = rhs - self._prescribed_columns(gap)
                 d_loc = np.zeros(self.asm.n_dofs)
                 if self.free.size:
-                    d_f = self.fact.solve(rhs)  # type: ignore[operator]
+                    d_f = self._solve_kept(rhs)
                     if self.mixing is not None:
                         if closed:  # the map x -> x - K0^-1 r(x) on the free dofs
                             d_f = self.mixing.step(u_loc[self.free], d_f)

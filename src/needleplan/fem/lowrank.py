@@ -1,0 +1,116 @@
+"""Named rank-one terms of a symmetric matrix, and a kept factor corrected for changed terms.
+
+A penalty coupling such as ``A = sum_j s_j c_j c_j^T`` changes between load steps by a few
+terms (a spring is added, removed, or its stiffness changes). A factor of ``K0`` (which held
+the terms ``T0``) then still solves ``K1 = K0 + U S U^T`` exactly through the
+Sherman-Morrison-Woodbury identity::
+
+    K1^-1 b = y - Z (S^-1 + U^T Z)^-1 U^T y,    y = K0^-1 b,   Z = K0^-1 U,
+
+where the columns of ``U`` are the terms in one set and not the other and ``S`` holds their
+weights (negative for terms gone). Each term carries a key: equal keys mean the same column and
+weight, so only the difference of two sets costs solves (one per new column, kept for as long
+as the factor lives). Units are those of the matrix (N/mm for a stiffness).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+__all__ = ["CorrectedSolve", "LowRankTerms"]
+
+
+@dataclass(frozen=True, eq=False)
+class LowRankTerms:
+    """``A = columns @ diag(weights) @ columns.T``, one named rank-one term per column.
+
+    Attributes
+    ----------
+    keys : (r,) int64
+        Unique names of the terms: two sets that share a key share its column and weight.
+    columns : csc (N, r)
+        The vectors c_j.
+    weights : (r,)
+        The weights s_j (nonzero).
+    """
+
+    keys: NDArray[np.int64]
+    columns: sp.csc_matrix
+    weights: Array
+
+    def __post_init__(self) -> None:
+        r = self.keys.shape[0]
+        if self.columns.shape[1] != r or self.weights.shape != (r,):
+            raise ValueError("keys (r,), columns (N, r) and weights (r,) must agree")
+        if np.unique(self.keys).size != r:
+            raise ValueError("the keys of low-rank terms must be unique")
+
+    @property
+    def rank(self) -> int:
+        """Number of terms r."""
+        return int(self.keys.shape[0])
+
+    def matrix(self) -> sp.csr_matrix:
+        """The matrix ``A`` (N, N), assembled."""
+        C = sp.csc_matrix(self.columns)
+        return (C @ sp.diags(self.weights) @ C.T).tocsr()
+
+    def minus(self, other: LowRankTerms) -> LowRankTerms:
+        """The terms of ``self - other`` (terms with the same key cancel).
+
+        Those only in ``self``, and those only in ``other`` with their weights negated.
+        """
+        new = ~np.isin(self.keys, other.keys)
+        gone = ~np.isin(other.keys, self.keys)
+        cols = sp.hstack(
+            [self.columns[:, np.flatnonzero(new)], other.columns[:, np.flatnonzero(gone)]],
+            format="csc",
+        )
+        return LowRankTerms(
+            np.r_[self.keys[new], other.keys[gone]],
+            cols,
+            np.r_[self.weights[new], -other.weights[gone]],
+        )
+
+
+@dataclass(eq=False)
+class CorrectedSolve:
+    """Solves with ``K0 + U S U^T`` through a solve with ``K0`` (Woodbury).
+
+    ``base`` solves ``K0`` on the free unknowns; ``columns`` (f, r) are the changed terms
+    restricted to them, ``weights`` (r,) their weights and ``keys`` their names, under which
+    ``cache`` keeps ``K0^-1 c`` (shared by the corrections of one factor). Built only when the
+    capacitance matrix ``S^-1 + U^T K0^-1 U`` is well conditioned (``ok``).
+    """
+
+    base: Callable[[Array], Array]
+    columns: Array
+    weights: Array
+    keys: NDArray[np.int64]
+    cache: dict[int, Array] = field(default_factory=dict)
+    ok: bool = True
+
+    def __post_init__(self) -> None:
+        missing = [j for j, k in enumerate(self.keys.tolist()) if k not in self.cache]
+        if missing:
+            Z_new = np.asarray(self.base(self.columns[:, missing])).reshape(-1, len(missing))
+            for i, j in enumerate(missing):
+                self.cache[int(self.keys[j])] = Z_new[:, i]
+        self.Z = np.stack([self.cache[int(k)] for k in self.keys], axis=1)
+        C = np.diag(1.0 / self.weights) + self.columns.T @ self.Z
+        C = 0.5 * (C + C.T)
+        self.ok = bool(np.all(np.isfinite(C))) and np.linalg.cond(C) < 1e10
+        self.C_inv = np.linalg.inv(C) if self.ok else np.zeros_like(C)
+        self.single = bool(getattr(self.base, "single", False))
+
+    def __call__(self, b: Array) -> Array:
+        """``(K0 + U S U^T)^-1 b`` for b (f,) or (f, k)."""
+        y = np.asarray(self.base(b))
+        return y - self.Z @ (self.C_inv @ (self.columns.T @ y))
