@@ -145,7 +145,31 @@ def _compile() -> Any:
                                     val += gg
                                 data[coo_to_csr[row + 3 * b + k]] += ve * val
 
-    return volume_measure, assemble_pressure
+    @numba.njit(cache=True, fastmath=False, nogil=True)
+    def averaged_pressure(theta, V, corner_group, group_volume, group_lam, lam, beta, out):
+        """Element pressures of the nodal-volume tet: ``(1 - beta) pbar_e + beta lam_e theta_e``.
+
+        ``pbar_e`` is the mean over the element's corners of ``lam_g theta_g``, ``theta_g`` the
+        volume-weighted mean of theta over the elements of group g.
+        """
+        m = theta.shape[0]
+        nodal = np.zeros(group_volume.shape[0])
+        for e in range(m):
+            w = V[e] * theta[e] / 4.0
+            for a in range(4):
+                nodal[corner_group[e, a]] += w
+        for g in range(nodal.shape[0]):
+            nodal[g] = group_lam[g] * (nodal[g] / group_volume[g])
+        for e in range(m):
+            pbar = (
+                nodal[corner_group[e, 0]]
+                + nodal[corner_group[e, 1]]
+                + nodal[corner_group[e, 2]]
+                + nodal[corner_group[e, 3]]
+            ) / 4.0
+            out[e] = pbar if beta == 0.0 else (1.0 - beta) * pbar + beta * lam[e] * theta[e]
+
+    return volume_measure, assemble_pressure, averaged_pressure
 
 
 def numba_available() -> bool:
@@ -185,15 +209,37 @@ def _usable_kernels(asm: Any) -> Any:
 class PressureKernels:
     """The compiled element terms for given element pressures (plain and nodal-volume tets).
 
-    ``theta(u)``: the volume measure (m,) of every element; ``element_terms(u, p, beta_lam,
-    want_tangent)``: forces (3n,) N, the element blocks in the assembler's CSR data order (nnz,)
-    N/mm (or None) and ``dtheta`` (m, 4, 3) 1/mm, for element pressures ``p`` (m,) MPa.
+    ``theta(u)``: the volume measure (m,) of every element; ``averaged_pressure(theta)``: the
+    nodal-volume tet's element pressures; ``element_terms(u, p, beta_lam, want_tangent)``:
+    forces (3n,) N, the element blocks in the assembler's CSR data order (nnz,) N/mm (or None)
+    and ``dtheta`` (m, 4, 3) 1/mm, for element pressures ``p`` (m,) MPa.
     """
 
     def __init__(self, asm: Any, kernels: Any) -> None:
         self.asm = asm
-        self._volume, self._assemble = kernels
+        self._volume, self._assemble, self._pressure = kernels
         self.neo = isinstance(asm.material, NeoHookean)
+
+    def averaged_pressure(self, theta: Array) -> Array:
+        """Element pressures (m,) MPa of a nodal-volume assembler for volume measures theta (m,).
+
+        The blend ``(1 - beta) pbar_e + beta lambda_e theta_e`` of
+        :meth:`needleplan.fem.nodal_volume.NodalVolumeAssembler._element_pressure`, with the
+        group average, in one compiled pass.
+        """
+        a = self.asm
+        out = np.empty(theta.shape[0])
+        self._pressure(
+            np.ascontiguousarray(theta, dtype=np.float64),
+            a.V,
+            a.corner_group,
+            a.group_volume,
+            a.group_lam,
+            a.lam,
+            float(a.beta),
+            out,
+        )
+        return out
 
     def theta(self, u: Array) -> Array:
         """Volume measure theta_e (m,): J - 1 or tr eps; raises where J <= 0 (neo-Hookean)."""

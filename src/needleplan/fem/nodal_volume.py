@@ -147,7 +147,7 @@ class NodalVolumeAssembler(Assembler):
         self, kern: PressureKernels, u: Array, want_tangent: bool
     ) -> tuple[Array, Array | None, Array]:
         theta = kern.theta(u)
-        pbar = self._element_pressure(self._average(theta), theta)
+        pbar = kern.averaged_pressure(theta)
         return kern.element_terms(u, pbar, self.beta * self.lam, want_tangent)
 
     def internal_force(self, u: Array) -> Array:
