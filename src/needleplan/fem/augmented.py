@@ -18,7 +18,13 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from needleplan.fem.condensed import attach_parts, condensed_parts, force_and_tangent, is_summed
+from needleplan.fem.condensed import (
+    CondensedParts,
+    attach_parts,
+    condensed_parts,
+    force_and_tangent,
+    is_summed,
+)
 from needleplan.fem.lowrank import LowRankTerms
 
 Array = NDArray[np.float64]
@@ -50,7 +56,11 @@ class AugmentedAssembler:
         K_total = (K + self.A).tocsr()
         parts = condensed_parts(K)
         if parts is not None:
-            attach_parts(K_total, parts.plus(self.A), summed=is_summed(K))
+            if parts.local is K:  # unsummed: K_total is already the new one-ring part
+                parts = CondensedParts(K_total, parts.C, parts.weights)
+            else:
+                parts = parts.plus(self.A)
+            attach_parts(K_total, parts, summed=is_summed(K))
         return f + self.A @ u - self.b, K_total
 
     def strain_energy(self, u: Array) -> float:
