@@ -29,6 +29,7 @@ from needleplan.fem.linsolve import PatternMemory
 from needleplan.fem.materials import Material
 from needleplan.fem.newton import NewtonOptions, solve_equilibrium
 from needleplan.fem.nodal_volume import ELEMENTS, make_assembler
+from needleplan.mesh.locate import PointLocator
 from needleplan.mesh.tetmesh import TetMesh
 from needleplan.needle.adapt import relocate_to_point
 from needleplan.needle.friction import NodeState, StickSlipLaw, friction_lengths, next_states
@@ -324,6 +325,7 @@ class _Insertion(RunState):
         self.boundary = boundary
         self.cache: tuple[Array, Any] | None = None  # (f_int, tangent) assembled at self.u
         self.last_quality: float | None = None  # min dihedral angle around the last relocation
+        self.reference_locator: PointLocator | None = None  # of X, until a node moves
 
     # ------------------------------------------------------------------ helpers
     def needle_nodes(self) -> NDArray[np.int64]:
@@ -338,6 +340,8 @@ class _Insertion(RunState):
 
     def relocate(self, point: Array, eligible: NDArray[np.bool_], radius: float) -> int | None:
         self.last_quality = None
+        if self.reference_locator is None:  # built again after every relocation
+            self.reference_locator = PointLocator(self.X.copy(), self.tets)
         reloc = relocate_to_point(
             self.X,
             self.u,
@@ -347,10 +351,12 @@ class _Insertion(RunState):
             eligible,
             radius,
             min_dihedral_deg=self.settings.min_dihedral_deg,
+            locator=self.reference_locator,
         )
         if reloc is None:
             return None
         k = reloc.node
+        self.reference_locator = None
         self.last_quality = reloc.min_dihedral_deg
         current = self.targets.positions(self.X + self.u, self.tets)
         self.X[k] = reloc.reference_position
