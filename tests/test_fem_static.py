@@ -248,3 +248,22 @@ def test_assembler_tangent_matches_finite_differences(rng):
         e[j] = h
         fd = (asm.strain_energy(u + e) - asm.strain_energy(u - e)) / (2 * h)
         assert f[j] == pytest.approx(fd, rel=1e-5, abs=1e-10)
+
+
+def test_block_pattern_from_the_node_graph_is_the_dof_pattern():
+    """The tangent's CSR pattern built from node pairs is, bitwise, the one sorted from all
+    (12 x 12) dof pairs of every element: same slots for every element entry, indices, indptr."""
+    from needleplan.fem.assembly import block_csr_pattern, csr_pattern
+    from needleplan.mesh import box_with_ellipsoid
+
+    mesh = box_with_ellipsoid(element_size_mm=10.0)
+    tets, n = mesh.tets, mesh.n_nodes
+    m = tets.shape[0]
+    dofs = (3 * tets[:, :, None] + np.arange(3)).reshape(m, 12)
+    rows, cols = np.repeat(dofs, 12, axis=1).ravel(), np.tile(dofs, (1, 12)).ravel()
+    expected = csr_pattern(rows, cols, 3 * n, 3 * n)
+    got = block_csr_pattern(tets, n)
+    assert got[1] == expected[1]  # nnz
+    for i in (0, 2, 3):  # slots, indices, indptr
+        np.testing.assert_array_equal(got[i], expected[i])
+        assert got[i].dtype == expected[i].dtype

@@ -52,6 +52,44 @@ def csr_pattern(
     return inverse.reshape(-1), int(unique.size), indices, indptr
 
 
+def block_csr_pattern(
+    tets: NDArray[np.int64], n_nodes: int
+) -> tuple[NDArray[np.int64], int, NDArray[np.int32], NDArray[np.int32]]:
+    """:func:`csr_pattern` of the element blocks of 3-dof nodes, built from the node graph.
+
+    The COO entries are those of every element's (4 x 3) x (4 x 3) block in the order
+    ``(e, a, i, b, k)`` (row dof ``3 tets[e, a] + i``, column dof ``3 tets[e, b] + k``), as
+    :class:`Assembler` lays them out. The same map, nnz, ``indices`` and ``indptr`` as
+    ``csr_pattern`` of those entries, for the cost of sorting the node pairs (16 per element)
+    instead of the dof pairs (144): node row I with L_I neighbours gives the dof rows
+    ``3 I + i``, each of ``3 L_I`` entries starting at ``9 ptr_I + 3 i L_I``.
+    """
+    t = np.asarray(tets, dtype=np.int64)
+    m, k = t.shape
+    I = np.repeat(t, k, axis=1).reshape(-1)  # node pairs in the order (e, a, b)
+    J = np.tile(t, (1, k)).reshape(-1)
+    unique, inverse = np.unique(I * n_nodes + J, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    counts = np.bincount(unique // n_nodes, minlength=n_nodes)
+    ptr = np.zeros(n_nodes + 1, dtype=np.int64)
+    np.cumsum(counts, out=ptr[1:])
+    three = np.arange(3)
+    # slot of (pair, i, k): 9 ptr_I + 3 i L_I + 3 (position of J in row I) + k
+    base = 9 * ptr[I] + 3 * (inverse - ptr[I])
+    slot = base[:, None, None] + three[:, None] * (3 * counts[I])[:, None, None] + three
+    nnz = 9 * int(unique.size)
+    indices = np.empty(nnz, dtype=np.int32)
+    columns = np.broadcast_to(3 * J[:, None, None] + three, slot.shape)
+    indices[slot.reshape(-1)] = columns.reshape(-1)
+    row_start = 9 * ptr[:-1, None] + three * (3 * counts)[:, None]  # (n, 3)
+    indptr = np.empty(3 * n_nodes + 1, dtype=np.int32)
+    indptr[:-1] = row_start.reshape(-1)
+    indptr[-1] = nnz
+    # the COO order (e, a, i, b, k) from the slots' (e, a, b, i, k)
+    coo = slot.reshape(m, k, k, 3, 3).transpose(0, 1, 3, 2, 4).reshape(-1)
+    return coo, nnz, indices, indptr
+
+
 class Assembler:
     """Residual, tangent and energy of a tet mesh of one hyperelastic (or linear) material.
 
@@ -90,10 +128,8 @@ class Assembler:
         m = self.tets.shape[0]
         dofs = (3 * self.tets[:, :, None] + np.arange(3)).reshape(m, 12)
         self.element_dofs = dofs
-        rows = np.repeat(dofs, 12, axis=1).ravel()
-        cols = np.tile(dofs, (1, 12)).ravel()
-        self._coo_to_csr, self._nnz, self._indices, self._indptr = csr_pattern(
-            rows, cols, self.n_dofs, self.n_dofs
+        self._coo_to_csr, self._nnz, self._indices, self._indptr = block_csr_pattern(
+            self.tets, self.n_nodes
         )
 
     # ------------------------------------------------------------------ kinematics
