@@ -192,8 +192,13 @@ class TetMesh:
     def boundary_faces(self) -> NDArray[np.int64]:
         """Triangles (k, 3) on the boundary, oriented with outward normals."""
         faces = self.tets[:, TET_FACES].reshape(-1, 3)
-        key = np.sort(faces, axis=1)
-        _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+        s = np.sort(faces, axis=1).astype(np.int64)
+        n = max(int(self.n_nodes), 1)
+        if n <= 2_000_000:  # one int64 per face (n^3 < 2^63): a 1-d sort, not a row sort
+            key = (s[:, 0] * n + s[:, 1]) * n + s[:, 2]
+            _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+        else:
+            _, inverse, counts = np.unique(s, axis=0, return_inverse=True, return_counts=True)
         return faces[counts[inverse.reshape(-1)] == 1]
 
     def boundary_nodes(self) -> NDArray[np.int64]:
