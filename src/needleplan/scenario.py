@@ -379,7 +379,7 @@ class SimulationConfig(_Model):
     step_mm: Annotated[float, Field(gt=0, le=20, allow_inf_nan=False)] = 1.0
     newton_rtol: Annotated[float, Field(gt=0, lt=1)] = 1e-6
     newton_max_iterations: Annotated[int, Field(ge=1, le=200)] = 60
-    newton_reuse_ratio: Annotated[float, Field(gt=0, lt=1)] = 0.8
+    newton_reuse_ratio: Annotated[float, Field(gt=0, lt=1)] = 0.9
     # modified Newton: Anderson mixing of the last this many steps of a kept factorization
     # (0: off); systems solved by GMRES (krylov_min_dofs and above) do not use it
     newton_anderson_depth: Annotated[int, Field(ge=0, le=50)] = 5
