@@ -12,7 +12,12 @@ import pytest
 
 from conftest import FAST_EMBEDDED as FAST
 from needleplan.embedded import contact_lengths
-from needleplan.fem.mollifier import ball_quadrature, ball_support_pattern, mollified_weights
+from needleplan.fem.mollifier import (
+    ball_quadrature,
+    ball_support_pattern,
+    mollified_weights,
+    mollified_weights_for_radii,
+)
 from needleplan.insertion import InsertionError, InsertionSettings, simulate_insertion
 from needleplan.mesh.locate import PointLocator
 from needleplan.needle import NeedlePose, StickSlipLaw
@@ -54,6 +59,16 @@ def test_mollified_weights_reproduce_linear_fields(problem):
     A = np.array([[1.0, 0.2, -0.3], [0.1, 0.9, 0.4], [0.0, -0.5, 1.2]])
     field = mesh.nodes @ A.T + np.array([1.0, 2.0, 3.0])
     np.testing.assert_allclose(W @ field, centres @ A.T + np.array([1.0, 2.0, 3.0]), atol=1e-9)
+
+
+def test_weights_for_several_radii_in_one_query_are_those_of_one_radius_each(problem):
+    mesh = problem.tissue.mesh
+    loc = PointLocator(mesh.nodes, mesh.tets)
+    centres = np.array([[45.0, 40.0, 30.0], [30.0, 20.0, 25.0], [40.0, 2.0, 30.0]])
+    both = mollified_weights_for_radii(loc, centres, (5.0, 0.635), mesh.n_nodes)
+    for W, r in zip(both, (5.0, 0.635), strict=True):
+        alone = mollified_weights(loc, centres, r, mesh.n_nodes)
+        assert (W != alone).nnz == 0
 
 
 def test_ball_support_pattern_is_the_weights_pattern_on_the_lattice_and_local_off_it(problem):

@@ -41,7 +41,11 @@ from numpy.typing import ArrayLike, NDArray
 from needleplan.fem.augmented import AugmentedAssembler
 from needleplan.fem.lowrank import LowRankTerms
 from needleplan.fem.memo import LastEvaluation
-from needleplan.fem.mollifier import ball_support_pattern, mollified_weights
+from needleplan.fem.mollifier import (
+    ball_support_pattern,
+    mollified_weights,
+    mollified_weights_for_radii,
+)
 from needleplan.fem.newton import solve_equilibrium
 from needleplan.insertion import (
     InsertionError,
@@ -186,14 +190,17 @@ class EmbeddedInsertion(RunState):
         return ref, inside
 
     def _add_stations(self, reference_points: Array, state: int, anchors: Array) -> None:
-        W_new = mollified_weights(self.reference_locator, reference_points, self.radius, self.n)
-        self.W = sp.vstack([self.W, W_new]).tocsr()
         if self.normal_radius == self.radius:
+            (W_new,) = mollified_weights_for_radii(
+                self.reference_locator, reference_points, (self.radius,), self.n
+            )
+            self.W = sp.vstack([self.W, W_new]).tocsr()
             self.Wn = self.W  # one ball: the same weights
         else:
-            Wn_new = mollified_weights(
-                self.reference_locator, reference_points, self.normal_radius, self.n
+            W_new, Wn_new = mollified_weights_for_radii(
+                self.reference_locator, reference_points, (self.radius, self.normal_radius), self.n
             )
+            self.W = sp.vstack([self.W, W_new]).tocsr()
             self.Wn = sp.vstack([self.Wn, Wn_new]).tocsr()
         self.centres = np.concatenate([self.centres, reference_points])
         self.state = np.concatenate([self.state, np.full(len(anchors), state, dtype=np.int64)])
@@ -242,7 +249,7 @@ class EmbeddedInsertion(RunState):
         k = self.state.size
         held3 = (self.state == NodeState.STUCK) | (self.state == NodeState.TIP)
         slip = self.state == NodeState.SLIP
-        A = sp.csr_matrix((3 * self.n, 3 * self.n))
+        A: sp.csr_matrix | None = None
         b = np.zeros(3 * self.n)
         forces = np.zeros((self.n, 3))
         anchor = np.where(self.state == NodeState.TIP, depth, self.anchor)
@@ -258,11 +265,12 @@ class EmbeddedInsertion(RunState):
                 continue
             stations = np.flatnonzero(sel)
             Ws = W[stations]
-            A = A + self.k_station * sp.kron(Ws.T @ Ws, P, format="csr")
+            part = self.k_station * sp.kron(Ws.T @ Ws, P, format="csr")
+            A = part if A is None else A + part
+            # columns w_j (x) q for every station j and basis vector q, j major
             first = 0 if basis.shape[1] == 1 else 1
-            for q in range(basis.shape[1]):
-                keys.append(3 * stations + first + q)
-                columns.append(sp.kron(Ws.T, basis[:, q : q + 1], format="csc"))
+            keys.append((3 * stations[:, None] + first + np.arange(basis.shape[1])).ravel())
+            columns.append(sp.kron(Ws.T, basis, format="csc"))
             # b = k sum_j w_j (x) P (goal_j - W_j X)
             rhs = (goal[sel] - Ws @ self.X) @ P.T  # (s, 3)
             b += self.k_station * (Ws.T @ rhs).reshape(-1)
@@ -277,6 +285,8 @@ class EmbeddedInsertion(RunState):
             sp.hstack(columns, format="csc") if columns else sp.csc_matrix((3 * self.n, 0)),
             np.full(sum(c.shape[1] for c in columns), self.k_station),
         )
+        if A is None:
+            A = sp.csr_matrix((3 * self.n, 3 * self.n))
         return A.tocsr(), b, np.asarray(forces), terms
 
     def shares(self, u: Array, depth: float) -> Array:

@@ -56,24 +56,46 @@ def mollified_weights(
     Row j holds ``w_a(c_j)``; each row sums to 1. A centre whose whole ball lies outside the
     mesh raises ``ValueError``. Deterministic; vectorized over centres and lattice points.
     """
+    return mollified_weights_for_radii(locator, centres, (radius,), n_nodes)[0]
+
+
+def mollified_weights_for_radii(
+    locator: PointLocator,
+    centres: Array,
+    radii: tuple[float, ...],
+    n_nodes: int,
+) -> list[sp.csr_matrix]:
+    """:func:`mollified_weights` at the same ``centres`` (k, 3) mm for each of ``radii`` (mm).
+
+    The quadrature points of every ball are located in one query of ``locator``.
+    """
     c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
-    offsets, qw = ball_quadrature(radius)
-    q = offsets.shape[0]
-    pts = (c[:, None, :] + offsets[None, :, :]).reshape(-1, 3)
-    elem, bary, inside = locator.locate_nearest(pts, tol=1e-9)
-    weight = np.tile(qw, c.shape[0]) * inside
-    row_sum = weight.reshape(-1, q).sum(axis=1)
-    if np.any(row_sum <= 0):
-        bad = int(np.flatnonzero(row_sum <= 0)[0])
-        raise ValueError(f"point {c[bad].tolist()} mm: its whole ball lies outside the tissue")
-    weight = weight / np.repeat(row_sum, q)
-    rows = np.repeat(np.arange(c.shape[0]), 4 * q)
-    cols = locator.tets[elem].reshape(-1)
-    vals = (bary * weight[:, None]).reshape(-1)
-    keep = vals != 0.0
-    return sp.csr_matrix(
-        (vals[keep], (rows[keep], cols[keep])), shape=(c.shape[0], n_nodes)
-    )  # duplicates are summed
+    rules = [ball_quadrature(r) for r in radii]
+    pts = np.concatenate(
+        [(c[:, None, :] + off[None, :, :]).reshape(-1, 3) for off, _ in rules], axis=0
+    )
+    elem_all, bary_all, inside_all = locator.locate_nearest(pts, tol=1e-9)
+    out = []
+    start = 0
+    for offsets, qw in rules:
+        q = offsets.shape[0]
+        stop = start + c.shape[0] * q
+        elem, bary, inside = elem_all[start:stop], bary_all[start:stop], inside_all[start:stop]
+        start = stop
+        weight = np.tile(qw, c.shape[0]) * inside
+        row_sum = weight.reshape(-1, q).sum(axis=1)
+        if np.any(row_sum <= 0):
+            bad = int(np.flatnonzero(row_sum <= 0)[0])
+            raise ValueError(f"point {c[bad].tolist()} mm: its whole ball lies outside the tissue")
+        weight = weight / np.repeat(row_sum, q)
+        rows = np.repeat(np.arange(c.shape[0]), 4 * q)
+        cols = locator.tets[elem].reshape(-1)
+        vals = (bary * weight[:, None]).reshape(-1)
+        keep = vals != 0.0
+        out.append(
+            sp.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(c.shape[0], n_nodes))
+        )  # duplicates are summed
+    return out
 
 
 def ball_support_pattern(
