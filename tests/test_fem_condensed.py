@@ -70,7 +70,10 @@ def test_an_unsummed_tangent_is_the_one_ring_part_and_stands_for_the_whole(block
     g, L = asm.force_and_tangent(u, summed=False)
     np.testing.assert_array_equal(f, g)
     assert is_summed(K) and not is_summed(L)
-    assert L is condensed_parts(L).local and L.nnz < 0.5 * K.nnz
+    local = condensed_parts(L).local  # L itself, as a twin on the same arrays (no cycle)
+    assert local is not L and np.shares_memory(local.data, L.data)
+    np.testing.assert_array_equal(local.indices, L.indices)
+    assert L.nnz < 0.5 * K.nnz
     scale = abs(K).max()
     assert abs(summed_matrix(L) - K).max() <= 1e-13 * scale
     x = rng.standard_normal(asm.n_dofs)
@@ -245,3 +248,39 @@ def test_an_equilibrium_is_the_same_through_either_form(block, monkeypatch, kryl
     assert a.iterations == b.iterations
     np.testing.assert_allclose(b.displacement, a.displacement, atol=1e-7 if krylov else 1e-9)
     assert abs(a.displacement[top, 2]).max() == pytest.approx(3.0)
+
+
+def test_tangents_do_not_refer_to_themselves():
+    """A tangent that carries its condensed parts (unsummed: the parts' local matrix is the
+    tangent itself) is freed as soon as it is dropped, without the cyclic garbage collector: a
+    reference cycle kept every Krylov iteration's tangent alive until a collection (+1.2 GiB
+    on the 50k-node phantom)."""
+    import gc
+    import weakref
+
+    import scipy.sparse as sp
+
+    from needleplan.fem.augmented import AugmentedAssembler
+    from needleplan.fem.materials import NeoHookean
+    from needleplan.fem.nodal_volume import NodalVolumeAssembler
+    from needleplan.mesh import box_with_ellipsoid
+
+    mesh = box_with_ellipsoid(element_size_mm=15.0)
+    asm = NodalVolumeAssembler(mesh.nodes, mesh.tets, NeoHookean(lam=0.3, mu=0.02))
+    springs = AugmentedAssembler(
+        asm, 0.1 * sp.identity(asm.n_dofs, format="csr"), np.zeros(asm.n_dofs)
+    )
+    u = np.zeros(asm.n_dofs)
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for assembler in (asm, springs):
+            for summed in (False, True):
+                _, K = assembler.force_and_tangent(u, summed=summed)
+                assert condensed_parts(K) is not None
+                ref = weakref.ref(K)
+                del K
+                assert ref() is None, (type(assembler).__name__, summed)
+    finally:
+        if enabled:
+            gc.enable()

@@ -102,7 +102,13 @@ def attach_parts(K: sp.csr_matrix, parts: CondensedParts, summed: bool = True) -
     """Hang ``parts`` on ``K`` (returned, not copied).
 
     ``summed=False`` marks ``K`` as holding ``parts.local`` only (the coupling not summed).
+    When ``parts.local`` is ``K`` itself it is replaced by a twin sharing K's arrays, so that
+    ``K`` does not refer to itself: a reference cycle would keep every tangent alive until the
+    cyclic garbage collector runs (hundreds of MB each on a 50k-node mesh).
     """
+    if parts.local is K:
+        twin = sp.csr_matrix((K.data, K.indices, K.indptr), shape=K.shape, copy=False)
+        parts = CondensedParts(twin, parts.C, parts.weights)
     setattr(K, _ATTRIBUTE, parts)
     setattr(K, _UNSUMMED, not summed)
     return K
