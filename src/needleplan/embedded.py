@@ -191,9 +191,7 @@ class EmbeddedInsertion(RunState):
 
     def _add_stations(self, reference_points: Array, state: int, anchors: Array) -> None:
         if self.normal_radius == self.radius:
-            (W_new,) = mollified_weights_for_radii(
-                self.reference_locator, reference_points, (self.radius,), self.n
-            )
+            W_new = mollified_weights(self.reference_locator, reference_points, self.radius, self.n)
             self.W = sp.vstack([self.W, W_new]).tocsr()
             self.Wn = self.W  # one ball: the same weights
         else:
