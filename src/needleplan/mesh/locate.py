@@ -34,12 +34,16 @@ def _barycentric_from_inverse(
     return np.concatenate([1.0 - lam.sum(axis=-1, keepdims=True), lam], axis=-1)
 
 
+def _edge_matrices(x: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Edge matrices (m, 3, 3), columns x1 - x0, x2 - x0, x3 - x0, of element corners (m, 4, 3)."""
+    return np.transpose(x[:, 1:, :] - x[:, :1, :], (0, 2, 1))
+
+
 def _inverse_edge_matrices(
     nodes: NDArray[np.float64], tets: NDArray[np.int64]
 ) -> NDArray[np.float64]:
     """Inverses (m, 3, 3) of the edge matrices [x1 - x0, x2 - x0, x3 - x0] (as columns)."""
-    x = nodes[tets]
-    d = np.transpose(x[:, 1:, :] - x[:, :1, :], (0, 2, 1))
+    d = _edge_matrices(nodes[tets])
     try:
         return np.linalg.inv(d)
     except np.linalg.LinAlgError as exc:
@@ -338,7 +342,7 @@ class PointLocator:
             el, lam, _ = self.locate_nearest(guess, tol)
             t = self.tets[el]  # (t, 4)
             x = self.nodes[t] + u[t]  # the guessed elements, displaced (t, 4, 3)
-            edges = np.transpose(x[:, 1:, :] - x[:, :1, :], (0, 2, 1))
+            edges = _edge_matrices(x)
             det = np.linalg.det(edges)
             ok = np.abs(det) > 0
             lam_d = np.zeros((todo.size, 4))

@@ -62,17 +62,14 @@ def relocate_to_point(
     eligible : (n,) bool, nodes that may move (not fixed, not on the needle)
     radius : mm, search radius around the point in the deformed configuration
     min_dihedral_deg : smallest dihedral angle allowed in any incident element
-    locator : a :class:`PointLocator` of ``reference_nodes`` and ``tets`` (optional; kept by
-        callers while the reference nodes do not move): the point is then found through it
-        (:meth:`PointLocator.locate_displaced`) instead of a locator of the deformed mesh
+    locator : a :class:`PointLocator` of ``reference_nodes`` and ``tets`` (built when not given;
+        callers keep one while the reference nodes do not move): the point is found through it
+        (:meth:`PointLocator.locate_displaced`)
     """
     x = reference_nodes + displacement
-    if locator is not None:
-        elem, bary, inside = locator.locate_displaced(displacement, point[None, :], tol=1e-9)
-    else:
-        elem, bary, inside = PointLocator(x, tets, lazy=True).locate_nearest(
-            point[None, :], tol=1e-9
-        )
+    if locator is None:
+        locator = PointLocator(reference_nodes, tets)
+    elem, bary, inside = locator.locate_displaced(displacement, point[None, :], tol=1e-9)
     if not inside[0]:
         return None
     ref_point = bary[0] @ reference_nodes[tets[elem[0]]]
