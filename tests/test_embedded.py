@@ -286,23 +286,46 @@ def test_the_straight_path_seed_spares_the_analyses_of_a_growing_coupling(monkey
     np.testing.assert_allclose(seeded.targets_final, grown.targets_final, atol=1e-6)
 
 
-def test_changed_springs_correct_the_kept_factor_instead_of_staling_it(monkeypatch):
-    """The stations' springs are named rank-one terms that assemble the coupling matrix; with
-    the kept factor corrected for the terms changed since it was factored (Woodbury), an
-    insertion refactors less often and ends in the same state to solver tolerance."""
-    import scipy.sparse as sp
+def _coupling_by_formula(run, depth):
+    """The springs' A (3n, 3n) and b (3n,) of an embedded run, dense, from its stations."""
+    from needleplan.needle.friction import NodeState
 
+    n, v, k = run.n, run.v, run.k_station
+    Q = np.eye(3) - np.outer(v, v)
+    W, Wn = run.W.toarray(), run.Wn.toarray()
+    A = np.zeros((3 * n, 3 * n))
+    b = np.zeros(3 * n)
+    for j, state in enumerate(run.state):
+        held = state in (NodeState.STUCK, NodeState.TIP)
+        anchor = depth if state == NodeState.TIP else run.anchor[j]
+        goal = run.p + anchor * v
+        normal = held or state == NodeState.SLIP
+        for weights, P, on in ((W[j], np.outer(v, v), held), (Wn[j], Q, normal)):
+            if not on:
+                continue
+            A += k * np.kron(np.outer(weights, weights), P)
+            b += k * np.kron(weights, P @ (goal - weights @ run.X))
+    return A, b
+
+
+def test_changed_springs_correct_the_kept_factor_instead_of_staling_it(monkeypatch):
+    """The stations' springs are named rank-one terms whose matrix and offset are those of the
+    springs' formula; with the kept factor corrected for the terms changed since it was
+    factored (Woodbury), an insertion refactors less often and ends in the same state to
+    solver tolerance."""
     import needleplan as npl
     import needleplan.embedded as em
     from needleplan.fem.linsolve import ScipySolver, register_linear_solver
 
-    seen: list[tuple[sp.csr_matrix, object]] = []
+    seen: list[tuple[np.ndarray, np.ndarray, object, object]] = []
     original = em.EmbeddedInsertion.coupling
 
     def recording(self, depth, shares):
         out = original(self, depth, shares)
-        if len(seen) < 40:
-            seen.append((out[0], out[3]))
+        if len(seen) < 40 and len(seen) % 4 == 0 or len(seen) == 39:
+            seen.append((*_coupling_by_formula(self, depth), out[0], out[2]))
+        elif len(seen) < 40:
+            seen.append((None, None, out[0], out[2]))
         return out
 
     count = [0]
@@ -321,9 +344,17 @@ def test_changed_springs_correct_the_kept_factor_instead_of_staling_it(monkeypat
     with_terms = count[0]
     count[0] = 0
     stale = npl.simulate(load_scenario(None, [*base, "simulation.newton_low_rank_terms=0"]))[0]
-    for A, terms in seen:
-        assert A.nnz == 0 or abs(terms.matrix() - A).max() <= 1e-12 * abs(A).max()
-    assert max(t.rank for _, t in seen) > 0
+    checked = 0
+    for A, b, b_terms, terms in seen:
+        if A is None:
+            continue
+        checked += 1
+        scale = max(abs(A).max(), 1e-300)
+        assert abs(terms.matrix().toarray() - A).max() <= 1e-12 * scale
+        np.testing.assert_allclose(b_terms, b, rtol=0, atol=1e-12 * max(abs(b).max(), 1e-300))
+        x = np.linspace(-1.0, 1.0, A.shape[0])
+        np.testing.assert_allclose(terms.apply(x), A @ x, rtol=0, atol=1e-12 * scale)
+    assert checked >= 10 and max(t.rank for *_, t in seen) > 0
     # measured: 4 factorizations against 9, targets equal to 3.4e-7 mm
     assert with_terms < count[0]
     np.testing.assert_allclose(corrected.targets_final, stale.targets_final, atol=1e-5)

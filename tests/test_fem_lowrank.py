@@ -41,6 +41,40 @@ def test_terms_assemble_their_sum_and_differences_cancel_shared_keys():
     )
     with pytest.raises(ValueError, match="unique"):
         LowRankTerms(np.array([1, 1]), sp.csc_matrix(np.ones((3, 2))), np.ones(2))
+    x = rng.normal(size=a.columns.shape[0])
+    np.testing.assert_allclose(a.apply(x), 3.0 * dense @ (dense.T @ x), atol=1e-13)
+
+
+def test_springs_given_as_terms_alone_act_as_their_assembled_matrix():
+    """AugmentedAssembler with the springs' terms and no matrix: the same forces, energy and
+    tangent as with the matrix the terms assemble (forces from the terms, A formed only for
+    the tangent)."""
+    from needleplan.fem.assembly import Assembler
+    from needleplan.fem.augmented import AugmentedAssembler
+    from needleplan.fem.materials import NeoHookean
+    from needleplan.mesh.phantom import box_with_ellipsoid
+
+    mesh = box_with_ellipsoid(
+        size_mm=(20.0, 20.0, 20.0),
+        centre_mm=(10.0, 10.0, 10.0),
+        semi_axes_mm=(5.0, 5.0, 5.0),
+        element_size_mm=8.0,
+    )
+    base = Assembler(mesh.nodes, mesh.tets, NeoHookean(lam=0.3, mu=0.01))
+    rng = np.random.default_rng(5)
+    terms = _terms([0, 3, 4], rng, n=base.n_dofs, nnz_per=9, weight=2.0)
+    b = rng.normal(size=base.n_dofs)
+    u = 0.01 * rng.normal(size=base.n_dofs)
+    lazy = AugmentedAssembler(base, None, b, terms)
+    full = AugmentedAssembler(base, terms.matrix(), b)
+    np.testing.assert_allclose(lazy.internal_force(u), full.internal_force(u), atol=1e-13)
+    assert lazy.strain_energy(u) == pytest.approx(full.strain_energy(u), rel=1e-13)
+    f_l, K_l = lazy.force_and_tangent(u)
+    f_f, K_f = full.force_and_tangent(u)
+    np.testing.assert_allclose(f_l, f_f, atol=1e-13)
+    assert abs(K_l - K_f).max() <= 1e-13 * abs(K_f).max()
+    with pytest.raises(ValueError, match="matrix"):
+        AugmentedAssembler(base, None, b)
 
 
 def test_a_corrected_factor_solves_the_changed_matrix_exactly():

@@ -116,6 +116,11 @@ class EmbeddedInsertion(RunState):
         self.anchor = np.zeros(0)  # needle coordinate of STUCK/TIP stations, mm
         self.direction = np.zeros(0)  # +1 / -1: the needle's slip relative to a SLIP station
         self.born = 0  # number of shaft stations born (birth positions j * spacing, j >= 1)
+        # The springs' vectors, fixed at each station's birth: column 3 j is w_j (x) v (axial,
+        # contact ball), columns 3 j + 1, 3 j + 2 are wn_j (x) q (normal ball, q the normal
+        # basis); and their reference values (k, 3): v . W_j X, q . Wn_j X.
+        self.spring_columns = sp.csc_matrix((3 * self.n, 0))
+        self.spring_reference = np.zeros((0, 3))
         self.cut_weights: sp.csr_matrix | None = None
         seed = self.path_coupling()
         if seed is not None:
@@ -192,6 +197,7 @@ class EmbeddedInsertion(RunState):
     def _add_stations(self, reference_points: Array, state: int, anchors: Array) -> None:
         if self.normal_radius == self.radius:
             W_new = mollified_weights(self.reference_locator, reference_points, self.radius, self.n)
+            Wn_new = W_new
             self.W = sp.vstack([self.W, W_new]).tocsr()
             self.Wn = self.W  # one ball: the same weights
         else:
@@ -200,10 +206,35 @@ class EmbeddedInsertion(RunState):
             )
             self.W = sp.vstack([self.W, W_new]).tocsr()
             self.Wn = sp.vstack([self.Wn, Wn_new]).tocsr()
+        self._add_spring_columns(W_new, Wn_new)
         self.centres = np.concatenate([self.centres, reference_points])
         self.state = np.concatenate([self.state, np.full(len(anchors), state, dtype=np.int64)])
         self.anchor = np.concatenate([self.anchor, anchors])
         self.direction = np.concatenate([self.direction, np.ones(len(anchors))])
+
+    def _add_spring_columns(self, W_new: sp.csr_matrix, Wn_new: sp.csr_matrix) -> None:
+        """Append the spring columns and reference values of stations with weights (k, n)."""
+        k = W_new.shape[0]
+        first = self.spring_columns.shape[1]
+        rows, cols, vals = [], [], []
+        for q, (weights, vector) in enumerate(
+            ((W_new, self.v), (Wn_new, self.normal_basis[:, 0]), (Wn_new, self.normal_basis[:, 1]))
+        ):
+            coo = weights.tocoo()
+            value = coo.data[:, None] * vector[None, :]  # (nnz, 3): w_a times the vector
+            keep = value != 0.0
+            rows.append((3 * coo.col[:, None] + np.arange(3))[keep])
+            cols.append(np.broadcast_to((first + 3 * coo.row + q)[:, None], keep.shape)[keep])
+            vals.append(value[keep])
+        block = sp.csc_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols) - first)),
+            shape=(3 * self.n, 3 * k),
+        )
+        self.spring_columns = sp.hstack([self.spring_columns, block], format="csc")
+        reference = np.column_stack(
+            [(W_new @ self.X) @ self.v, (Wn_new @ self.X) @ self.normal_basis]
+        )
+        self.spring_reference = np.concatenate([self.spring_reference, reference])
 
     def _tissue_at_tip(self, depth: float) -> sp.csr_matrix:
         """Mollifier weights (1, n) of the tissue where the tip is now (the cutting force's)."""
@@ -234,58 +265,34 @@ class EmbeddedInsertion(RunState):
                 f"the insertion point {self.p.tolist()} mm is not on the tissue: {exc}"
             ) from exc
 
-    def coupling(
-        self, depth: float, shares: Array
-    ) -> tuple[sp.csr_matrix, Array, Array, LowRankTerms]:
-        """Penalty matrix A (3n, 3n), offset b (3n,), dead loads (n, 3) and A's named terms.
+    def coupling(self, depth: float, shares: Array) -> tuple[Array, Array, LowRankTerms]:
+        """Offset b (3n,) N, dead loads (n, 3) N and the springs as named rank-one terms.
 
-        ``A = k sum_j (w_j (x) v)(w_j (x) v)^T`` over held stations (axial ball) plus
-        ``k sum_j sum_q (wn_j (x) q)(wn_j (x) q)^T`` over held and slipping stations (normal
-        ball, q the normal basis): the terms are keyed ``3 j`` (axial) and ``3 j + 1``,
-        ``3 j + 2`` (normal) for station j, whose weights never change once it is born.
+        The springs' matrix is ``A = k sum_j (w_j (x) v)(w_j (x) v)^T`` over held stations
+        (axial ball) plus ``k sum_j sum_q (wn_j (x) q)(wn_j (x) q)^T`` over held and slipping
+        stations (normal ball, q the normal basis): ``A = terms.matrix()``, the terms keyed
+        ``3 j`` (axial) and ``3 j + 1``, ``3 j + 2`` (normal) for station j, whose vectors never
+        change once it is born (:attr:`spring_columns`). Each spring pulls its component of
+        the station's mean position to the needle: ``b = k sum c (c . goal - c . X)`` over the
+        same terms, so ``1/2 u^T A u - b^T u = k/2 sum (c^T (X + u) - c . goal)^2 + const``.
         """
-        k = self.state.size
         held3 = (self.state == NodeState.STUCK) | (self.state == NodeState.TIP)
         slip = self.state == NodeState.SLIP
-        A: sp.csr_matrix | None = None
-        b = np.zeros(3 * self.n)
         forces = np.zeros((self.n, 3))
         anchor = np.where(self.state == NodeState.TIP, depth, self.anchor)
         goal = self.p + anchor[:, None] * self.v  # (k, 3)
-        # axial rows on the contact ball (held stations), normal rows on the normal ball
-        keys: list[Array] = []
-        columns: list[sp.csc_matrix] = []
-        for sel, W, P, basis in (
-            (held3, self.W, self.P_axial, self.v[:, None]),
-            (held3 | slip, self.Wn, self.Q, self.normal_basis),
-        ):
-            if not sel.any():
-                continue
-            stations = np.flatnonzero(sel)
-            Ws = W[stations]
-            part = self.k_station * sp.kron(Ws.T @ Ws, P, format="csr")
-            A = part if A is None else A + part
-            # columns w_j (x) q for every station j and basis vector q, j major
-            first = 0 if basis.shape[1] == 1 else 1
-            keys.append((3 * stations[:, None] + first + np.arange(basis.shape[1])).ravel())
-            columns.append(sp.kron(Ws.T, basis, format="csc"))
-            # b = k sum_j w_j (x) P (goal_j - W_j X)
-            rhs = (goal[sel] - Ws @ self.X) @ P.T  # (s, 3)
-            b += self.k_station * (Ws.T @ rhs).reshape(-1)
+        on = np.column_stack([held3, held3 | slip, held3 | slip])  # (k, 3) by key 3 j + q
+        keys = np.flatnonzero(on.ravel())
+        gap = np.column_stack([goal @ self.v, goal @ self.normal_basis]) - self.spring_reference
+        columns = self.spring_columns[:, keys]
+        weights = np.full(keys.size, self.k_station)
+        b = columns @ (weights * gap.ravel()[keys])
         if slip.any():
             fr = self.law.kinetic_N_per_mm * shares[slip] * self.direction[slip]
             forces += self.W[np.flatnonzero(slip)].T @ (fr[:, None] * self.v[None, :])
         if self.punctured and self.cut_weights is not None and self.law.cutting_N > 0:
             forces += self.cut_weights.T @ (self.law.cutting_N * self.v[None, :])
-        assert k == self.W.shape[0]
-        terms = LowRankTerms(
-            np.concatenate(keys) if keys else np.zeros(0, dtype=np.int64),
-            sp.hstack(columns, format="csc") if columns else sp.csc_matrix((3 * self.n, 0)),
-            np.full(sum(c.shape[1] for c in columns), self.k_station),
-        )
-        if A is None:
-            A = sp.csr_matrix((3 * self.n, 3 * self.n))
-        return A.tocsr(), b, np.asarray(forces), terms
+        return np.asarray(b), np.asarray(forces), LowRankTerms(keys, columns, weights)
 
     def shares(self, u: Array, depth: float) -> Array:
         """Shares (k,) mm of the embedded length of the stations on the needle (0 off it)."""
@@ -343,8 +350,8 @@ class EmbeddedInsertion(RunState):
         shares_used = self.shares(predicted, depth)  # first taken in the predicted configuration
         previous: tuple[Array, Array] | None = None  # (shares used, shares found) last pass
         for passes in range(1, st.max_state_iterations + 1):  # noqa: B007
-            A, b, forces, terms = self.coupling(depth, shares_used)
-            asm = AugmentedAssembler(self.asm, A, b, terms)
+            b, forces, terms = self.coupling(depth, shares_used)
+            asm = AugmentedAssembler(self.asm, None, b, terms)
             eq = solve_equilibrium(
                 asm,
                 self.supports,

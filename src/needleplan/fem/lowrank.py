@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -61,6 +62,14 @@ class LowRankTerms:
         """The matrix ``A`` (N, N), assembled."""
         C = sp.csc_matrix(self.columns)
         return (C @ sp.diags(self.weights) @ C.T).tocsr()
+
+    @cached_property
+    def _transposed(self) -> sp.csr_matrix:
+        return sp.csr_matrix(self.columns.T)
+
+    def apply(self, x: Array) -> Array:
+        """``A @ x`` (N,) from the terms, without assembling ``A``."""
+        return np.asarray(self.columns @ (self.weights * (self._transposed @ x)))
 
     def minus(self, other: LowRankTerms) -> LowRankTerms:
         """The terms of ``self - other`` (terms with the same key cancel).
