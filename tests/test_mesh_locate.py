@@ -188,3 +188,54 @@ def test_locating_in_the_displaced_mesh_through_the_reference_one(phantom, locat
     np.testing.assert_allclose(
         np.einsum("pj,pjk->pk", d[1][ins], x[phantom.tets[d[0][ins]]]), pts[ins], atol=1e-9
     )
+
+
+def test_face_neighbours_share_the_face_opposite_the_vertex(phantom):
+    from needleplan.mesh.locate import face_neighbours
+
+    nb = face_neighbours(phantom.tets)
+    e, i = np.nonzero(nb >= 0)
+    f = nb[e, i]
+    # the face of e without its vertex i is a face of f, and f's neighbour across it is e
+    face = phantom.tets[e][i[:, None] != np.arange(4)].reshape(-1, 3)
+    assert all(set(a) <= set(b) for a, b in zip(face, phantom.tets[f], strict=True))
+    back = (nb[f] == e[:, None]).sum(axis=1)
+    np.testing.assert_array_equal(back, 1)
+    # the faces without a neighbour are the mesh's boundary
+    assert int((nb < 0).sum()) == phantom.boundary_faces().shape[0]
+
+
+def test_walking_from_seeds_finds_what_the_search_finds(phantom, locator, monkeypatch):
+    """locate_from: the points of known elements from far seeds, by walking alone (the box is
+    convex); points outside, and walks cut short, get the search's answer."""
+    elements, bary, points = _known_points(phantom, 400, seed=7)
+    rng = np.random.default_rng(8)
+    seeds = rng.integers(0, phantom.n_elements, points.shape[0])
+    walker = PointLocator(phantom)
+    searched = []
+    search = walker.locate_nearest
+    monkeypatch.setattr(walker, "locate_nearest", lambda p, tol=1e-9: searched.append(len(p)))
+    found, b, inside = walker.locate_from(points, seeds)
+    assert searched == []
+    monkeypatch.setattr(walker, "locate_nearest", search)
+    assert inside.all()
+    np.testing.assert_array_equal(found, elements)
+    np.testing.assert_allclose(b, bary, rtol=0, atol=1e-10)
+    # a ball of lattice points about each of a few centres, some of it outside the box
+    lo, hi = phantom.nodes.min(axis=0), phantom.nodes.max(axis=0)
+    centres = np.array([lo + 0.5 * (hi - lo), lo + [1.0, 1.0, 1.0], [lo[0] + 3.0, hi[1], 30.0]])
+    k = np.arange(-3, 4) * 2.0
+    offsets = np.stack(np.meshgrid(k, k, k, indexing="ij"), axis=-1).reshape(-1, 3)
+    pts = (centres[:, None, :] + offsets[None]).reshape(-1, 3)
+    centre_el, _, _ = locator.locate_nearest(centres)
+    for steps in (48, 1):
+        seeds = np.repeat(centre_el, offsets.shape[0])
+        el, lam, ins = locator.locate_from(pts, seeds, max_steps=steps)
+        el_s, lam_s, ins_s = locator.locate_nearest(pts)
+        np.testing.assert_array_equal(ins, ins_s)
+        assert 0 < ins.sum() < pts.shape[0]
+        x = np.einsum("pa,pai->pi", lam[ins], phantom.nodes[phantom.tets[el[ins]]])
+        np.testing.assert_allclose(x, pts[ins], rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(el[~ins], el_s[~ins])
+    with pytest.raises(ValueError, match="seeds"):
+        locator.locate_from(pts, centre_el)

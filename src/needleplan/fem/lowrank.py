@@ -76,8 +76,8 @@ class LowRankTerms:
 
         Those only in ``self``, and those only in ``other`` with their weights negated.
         """
-        new = ~np.isin(self.keys, other.keys)
-        gone = ~np.isin(other.keys, self.keys)
+        new = ~np.isin(self.keys, other.keys, assume_unique=True)
+        gone = ~np.isin(other.keys, self.keys, assume_unique=True)
         cols = sp.hstack(
             [self.columns[:, np.flatnonzero(new)], other.columns[:, np.flatnonzero(gone)]],
             format="csc",

@@ -17,6 +17,8 @@ The parts of the ball outside the tissue are left out (the weights are renormali
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
@@ -33,16 +35,25 @@ def ball_quadrature(radius: float, per_radius: int = LATTICE_PER_RADIUS) -> tupl
     """Offsets (q, 3) mm and weights (q,) summing to 1 of the bump phi over a ball of ``radius``.
 
     A cubic lattice of spacing ``radius / per_radius`` centred on the origin (symmetric under
-    the 48 symmetries of the cube), each point weighted by ``phi(|o| / radius)``.
+    the 48 symmetries of the cube), each point weighted by ``phi(|o| / radius)``. The arrays
+    are read-only (shared by every call with the same arguments).
     """
     if not (np.isfinite(radius) and radius > 0):
         raise ValueError(f"radius must be > 0 mm, got {radius!r}")
+    return _ball_quadrature(float(radius), int(per_radius))
+
+
+@lru_cache(maxsize=32)
+def _ball_quadrature(radius: float, per_radius: int) -> tuple[Array, Array]:
     k = np.arange(-per_radius, per_radius + 1)
     grid = np.stack(np.meshgrid(k, k, k, indexing="ij"), axis=-1).reshape(-1, 3) / per_radius
     s2 = (grid**2).sum(axis=1)
     keep = s2 < 1.0
     w = (1.0 - s2[keep]) ** 2
-    return grid[keep] * radius, w / w.sum()
+    offsets, weights = grid[keep] * radius, w / w.sum()
+    offsets.setflags(write=False)
+    weights.setflags(write=False)
+    return offsets, weights
 
 
 def mollified_weights(
@@ -74,7 +85,10 @@ def mollified_weights_for_radii(
     pts = np.concatenate(
         [(c[:, None, :] + off[None, :, :]).reshape(-1, 3) for off, _ in rules], axis=0
     )
-    elem_all, bary_all, inside_all = locator.locate_nearest(pts, tol=1e-9)
+    # each ball's points are walked to from the element of its centre (a few steps each)
+    centre_elements, _, _ = locator.locate_nearest(c, tol=1e-9)
+    seeds = np.concatenate([np.repeat(centre_elements, off.shape[0]) for off, _ in rules])
+    elem_all, bary_all, inside_all = locator.locate_from(pts, seeds, tol=1e-9)
     out = []
     start = 0
     for offsets, qw in rules:

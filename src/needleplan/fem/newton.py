@@ -279,17 +279,17 @@ class _Increment:
         if diff.rank == 0 or diff.rank > self.opt.max_low_rank_terms:
             return None
         U = diff.columns if self.T is None else (self.T.T @ diff.columns)
-        U = sp.csr_matrix(U)
+        U = np.asarray(U.toarray())  # (3n, r), r <= max_low_rank_terms: as dense as its use
         corrected = CorrectedSolve(
             self.fact.solve,  # type: ignore[arg-type]
-            U[self.free].toarray(),
+            U[self.free],
             diff.weights,
             diff.keys,
             self.fact.solved_terms,
         )
         if not corrected.ok:
             return None
-        return corrected, U[self.pd].toarray(), diff.weights
+        return corrected, U[self.pd], diff.weights
 
     def _solve_kept(self, rhs: Array) -> Array:
         """The kept factor's solve on the free dofs, corrected for changed terms if any."""

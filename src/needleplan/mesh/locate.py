@@ -50,6 +50,29 @@ def _inverse_edge_matrices(
         raise InputError("a tet is degenerate (singular edge matrix)") from exc
 
 
+def face_neighbours(tets: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Neighbours (m, 4) of each tet across the face opposite each of its vertices (-1: none).
+
+    Entry ``[e, i]`` is the other element holding the face of ``e`` without its vertex ``i``
+    (the face on which barycentric coordinate ``i`` vanishes), or -1 on the boundary.
+    """
+    t = np.asarray(tets, dtype=np.int64)
+    m = t.shape[0]
+    opposite = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
+    faces = np.sort(t[:, opposite], axis=2).reshape(-1, 3)  # (4m, 3), face 4 e + i
+    n = int(t.max()) + 1 if t.size else 1
+    if n <= 2_000_000:  # one int64 per face (n^3 < 2^63)
+        keys = (faces[:, 0] * n + faces[:, 1]) * n + faces[:, 2]
+    else:
+        keys = np.unique(faces, axis=0, return_inverse=True)[1].reshape(-1)
+    order = np.argsort(keys, kind="stable")
+    pair = np.flatnonzero(keys[order][1:] == keys[order][:-1])  # order[k] ~ order[k + 1]
+    out = np.full(4 * m, -1, dtype=np.int64)
+    a, b = order[pair], order[pair + 1]
+    out[a], out[b] = b // 4, a // 4
+    return out.reshape(m, 4)
+
+
 def barycentric_coordinates(
     nodes: ArrayLike, tets: ArrayLike, elements: ArrayLike, points: ArrayLike
 ) -> NDArray[np.float64]:
@@ -191,6 +214,7 @@ class PointLocator:
             self._inv = _inverse_edge_matrices(nodes_a, tets_a)
             self._have = np.ones(m, dtype=bool)
         self._origin = x[:, 0, :]
+        self._neighbours_value: NDArray[np.int64] | None = None
         self._tree_value: cKDTree | None = None if lazy else cKDTree(self._centroids)
 
     @property
@@ -201,6 +225,13 @@ class PointLocator:
             r2 = ((x - self._centroids[:, None, :]) ** 2).sum(axis=2)
             self._reach_value = float(np.sqrt(r2.max()))
         return self._reach_value
+
+    @property
+    def _neighbours(self) -> NDArray[np.int64]:
+        """Face neighbours (m, 4) (:func:`face_neighbours`, computed once)."""
+        if self._neighbours_value is None:
+            self._neighbours_value = face_neighbours(self.tets)
+        return self._neighbours_value
 
     @property
     def _tree(self) -> cKDTree:
@@ -296,6 +327,62 @@ class PointLocator:
             k = min(2 * k, m)
         return elements, bary, inside
 
+    def locate_from(
+        self, points: ArrayLike, seeds: ArrayLike, tol: float = 1e-9, max_steps: int = 48
+    ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.bool_]]:
+        """:meth:`locate_nearest` for points near known elements, by walking from them.
+
+        Parameters
+        ----------
+        points : array_like, shape (p, 3)
+            Query points, mm.
+        seeds : array_like of int, shape (p,)
+            An element near each point (where the walk starts).
+        tol : float
+            As in :meth:`locate_nearest`.
+        max_steps : int
+            Steps a walk may take before its point is searched for instead.
+
+        Returns
+        -------
+        elements, bary, inside
+            As :meth:`locate_nearest`: for a point inside, an element holding it (on a face
+            shared by two elements, either: the barycentric interpolation is the same).
+
+        Notes
+        -----
+        Each step moves to the neighbour across the face of the most negative barycentric
+        coordinate (a visibility walk), so a point a few elements from its seed costs a few
+        3 x 3 products, with no search. Walks that leave the mesh (the point is outside, or
+        the mesh is not convex between seed and point) or take more than ``max_steps`` (a
+        cycle) hand their points to :meth:`locate_nearest`, so the answers are its answers.
+        """
+        p = _as_points(points)
+        el = np.asarray(seeds, dtype=np.int64).reshape(-1).copy()
+        if el.shape[0] != p.shape[0]:
+            raise InputError(f"seeds must have shape ({p.shape[0]},), got {el.shape}")
+        n_p = p.shape[0]
+        elements = np.zeros(n_p, dtype=np.int64)
+        bary = np.zeros((n_p, 4))
+        inside = np.zeros(n_p, dtype=bool)
+        walking = np.flatnonzero(np.all(np.abs(p) < 1e150, axis=1) & (el >= 0))
+        el_w = el[walking]
+        for _ in range(max(1, int(max_steps))):
+            if not walking.size:
+                break
+            lam = _barycentric_from_inverse(self._inverses(el_w), self._origin[el_w], p[walking])
+            worst = np.argmin(lam, axis=1)
+            ok = lam[np.arange(walking.size), worst] >= -tol
+            done = walking[ok]
+            elements[done], bary[done], inside[done] = el_w[ok], lam[ok], True
+            nxt = self._neighbours[el_w[~ok], worst[~ok]]
+            on = nxt >= 0  # the others left the mesh: searched for below
+            walking, el_w = walking[~ok][on], nxt[on]
+        rest = np.flatnonzero(~inside)
+        if rest.size:
+            elements[rest], bary[rest], inside[rest] = self.locate_nearest(p[rest], tol)
+        return elements, bary, inside
+
     def locate_displaced(
         self, displacement: ArrayLike, points: ArrayLike, tol: float = 1e-9, iterations: int = 8
     ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.bool_]]:
@@ -336,10 +423,14 @@ class PointLocator:
         inside = np.zeros(n_p, dtype=bool)
         todo = np.flatnonzero(np.all(np.abs(p) < 1e150, axis=1))
         guess = p[todo].copy()
+        seeds: NDArray[np.int64] | None = None  # the last guesses' elements (walks start there)
         for _ in range(max(0, int(iterations))):
             if not todo.size:
                 break
-            el, lam, _ = self.locate_nearest(guess, tol)
+            if seeds is None:
+                el, lam, _ = self.locate_nearest(guess, tol)
+            else:
+                el, lam, _ = self.locate_from(guess, seeds, tol)
             t = self.tets[el]  # (t, 4)
             x = self.nodes[t] + u[t]  # the guessed elements, displaced (t, 4, 3)
             edges = _edge_matrices(x)
@@ -355,7 +446,7 @@ class PointLocator:
             elements[done], bary[done], inside[done] = el[ok], lam_d[ok], True
             # the next guess: p minus the displacement at the guess
             u_guess = np.einsum("pa,pai->pi", lam[~ok], u[t[~ok]])
-            todo, guess = todo[~ok], p[todo[~ok]] - u_guess
+            todo, guess, seeds = todo[~ok], p[todo[~ok]] - u_guess, el[~ok]
         if todo.size:
             rest = PointLocator(self.nodes + u, self.tets, k=self.k, lazy=True)
             el, lam, ins = rest.locate_nearest(p[todo], tol)
