@@ -115,8 +115,14 @@ class CorrectedSolve:
         self.Z = np.stack([self.cache[int(k)] for k in self.keys], axis=1)
         C = np.diag(1.0 / self.weights) + self.columns.T @ self.Z
         C = 0.5 * (C + C.T)
-        self.ok = bool(np.all(np.isfinite(C))) and np.linalg.cond(C) < 1e10
-        self.C_inv = np.linalg.inv(C) if self.ok else np.zeros_like(C)
+        self.ok = bool(np.all(np.isfinite(C)))
+        self.C_inv = np.zeros_like(C)
+        if self.ok:  # C is symmetric: one eigen-decomposition gives its condition and inverse
+            lam, V = np.linalg.eigh(C)
+            size = np.abs(lam)
+            self.ok = bool(size.min() > 1e-10 * size.max())
+            if self.ok:
+                self.C_inv = (V / lam) @ V.T
         self.single = bool(getattr(self.base, "single", False))
 
     def __call__(self, b: Array) -> Array:

@@ -438,7 +438,7 @@ class _Increment:
             if d_loc is None:
                 assert self.fact is not None
                 rhs = -r_f
-                if self.pd.size:
+                if self.pd.size and np.any(gap):  # (none: the prescribed values are reached)
                     rhs = rhs - self._prescribed_columns(gap)
                 d_loc = np.zeros(self.asm.n_dofs)
                 if self.free.size:
