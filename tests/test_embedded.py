@@ -69,6 +69,13 @@ def test_weights_for_several_radii_in_one_query_are_those_of_one_radius_each(pro
     for W, r in zip(both, (5.0, 0.635), strict=True):
         alone = mollified_weights(loc, centres, r, mesh.n_nodes)
         assert (W != alone).nnz == 0
+    # balls walked to from other (far) elements than their centres': the same weights
+    far = np.array([0, mesh.n_elements // 2, mesh.n_elements - 1])
+    seeded = mollified_weights_for_radii(loc, centres, (5.0, 0.635), mesh.n_nodes, far)
+    for W, V in zip(both, seeded, strict=True):
+        assert abs(W - V).max() <= 1e-14
+    with pytest.raises(ValueError, match="centre_elements"):
+        mollified_weights(loc, centres, 5.0, mesh.n_nodes, far[:2])
 
 
 def test_ball_support_pattern_is_the_weights_pattern_on_the_lattice_and_local_off_it(problem):

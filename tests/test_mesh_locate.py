@@ -170,6 +170,12 @@ def test_locating_in_the_displaced_mesh_through_the_reference_one(phantom, locat
     assert inside.all()
     np.testing.assert_array_equal(el, elements)
     np.testing.assert_allclose(b, bary, rtol=0, atol=1e-10)
+    # the first guesses walked to from given (here random) elements: the same answers
+    seeds = np.random.default_rng(9).integers(0, phantom.n_elements, points.shape[0])
+    el_s, b_s, inside_s = locator.locate_displaced(u, points, seeds=seeds)
+    assert not built and inside_s.all()
+    np.testing.assert_array_equal(el_s, elements)
+    np.testing.assert_allclose(b_s, bary, rtol=0, atol=1e-10)
     monkeypatch.setattr(PointLocator, "__init__", original_init)
     # outside the displaced mesh (beyond its faces): the whole search's answers
     rng = np.random.default_rng(8)

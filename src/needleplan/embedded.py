@@ -119,6 +119,7 @@ class EmbeddedInsertion(RunState):
         # The springs' vectors, fixed at each station's birth: column 3 j is w_j (x) v (axial,
         # contact ball), columns 3 j + 1, 3 j + 2 are wn_j (x) q (normal ball, q the normal
         # basis); and their reference values (k, 3): v . W_j X, q . Wn_j X.
+        self.last_element: int | None = None  # reference element of the last point mapped
         self.spring_columns = sp.csc_matrix((3 * self.n, 0))
         self.spring_reference = np.zeros((0, 3))
         self.cut_weights: sp.csr_matrix | None = None
@@ -163,10 +164,12 @@ class EmbeddedInsertion(RunState):
 
     def _reference_points(
         self, points: Array, skip_outside: bool = False, u: Array | None = None
-    ) -> tuple[Array, Array]:
+    ) -> tuple[Array, Array, NDArray[np.int64]]:
         """Map positions (p, 3) in the configuration ``u`` (default: current) to the reference.
 
-        Returns the reference points of those inside the deformed tissue and the inside mask.
+        Returns the reference points of those inside the deformed tissue, the inside mask and
+        their elements. The look-ups start at the element of the last point mapped (the needle
+        moves on along its line: the next points are a few elements away).
         A point outside by less than the contact radius counts as inside, at the nearest point
         of its closest element: the dimple the needle pulls into the surface around the entry
         is deeper on the needle line than the stations' mean (which the needle holds), so on a
@@ -175,7 +178,10 @@ class EmbeddedInsertion(RunState):
         """
         u = self.u if u is None else u
         x = self.X + u
-        elem, bary, inside = self.reference_locator.locate_displaced(u, points, tol=1e-9)
+        seeds = None if self.last_element is None else np.full(len(points), self.last_element)
+        elem, bary, inside = self.reference_locator.locate_displaced(
+            u, points, tol=1e-9, seeds=seeds
+        )
         if not inside.all():
             out = np.flatnonzero(~inside)
             clamped = np.clip(bary[out], 0.0, None)
@@ -192,17 +198,27 @@ class EmbeddedInsertion(RunState):
                 f"{np.round(points[k], 3).tolist()} mm is outside the deformed tissue)"
             )
         ref = np.einsum("pa,pai->pi", bary[inside], self.X[self.tets[elem[inside]]])
-        return ref, inside
+        if inside.any():
+            self.last_element = int(elem[inside][-1])
+        return ref, inside, elem[inside]
 
-    def _add_stations(self, reference_points: Array, state: int, anchors: Array) -> None:
+    def _add_stations(
+        self,
+        reference_points: Array,
+        state: int,
+        anchors: Array,
+        elements: NDArray[np.int64] | None = None,
+    ) -> None:
+        """Stations at reference points (k, 3) mm (in ``elements`` (k,), if known)."""
+        loc = self.reference_locator
         if self.normal_radius == self.radius:
-            W_new = mollified_weights(self.reference_locator, reference_points, self.radius, self.n)
+            W_new = mollified_weights(loc, reference_points, self.radius, self.n, elements)
             Wn_new = W_new
             self.W = sp.vstack([self.W, W_new]).tocsr()
             self.Wn = self.W  # one ball: the same weights
         else:
             W_new, Wn_new = mollified_weights_for_radii(
-                self.reference_locator, reference_points, (self.radius, self.normal_radius), self.n
+                loc, reference_points, (self.radius, self.normal_radius), self.n, elements
             )
             self.W = sp.vstack([self.W, W_new]).tocsr()
             self.Wn = sp.vstack([self.Wn, Wn_new]).tocsr()
@@ -238,8 +254,8 @@ class EmbeddedInsertion(RunState):
 
     def _tissue_at_tip(self, depth: float) -> sp.csr_matrix:
         """Mollifier weights (1, n) of the tissue where the tip is now (the cutting force's)."""
-        tip_ref, _ = self._reference_points((self.p + depth * self.v)[None, :])
-        return mollified_weights(self.reference_locator, tip_ref, self.radius, self.n)
+        tip_ref, _, elements = self._reference_points((self.p + depth * self.v)[None, :])
+        return mollified_weights(self.reference_locator, tip_ref, self.radius, self.n, elements)
 
     def check_path(self) -> None:
         """Refuse a needle whose straight path leaves the undeformed tissue before its depth."""
@@ -333,9 +349,9 @@ class EmbeddedInsertion(RunState):
             if j_end > self.born:
                 s = self.spacing * np.arange(self.born + 1, j_end + 1)
                 pts = self.p + s[:, None] * self.v
-                ref, inside = self._reference_points(pts, skip_outside=True, u=predicted)
+                ref, inside, elements = self._reference_points(pts, skip_outside=True, u=predicted)
                 if ref.shape[0]:
-                    self._add_stations(ref, NodeState.SLIP, s[inside])
+                    self._add_stations(ref, NodeState.SLIP, s[inside], elements)
                 self.born = j_end
             self.cut_weights = self._tissue_at_tip(depth)
         self.anchor[self.state == NodeState.STUCK] += delta

@@ -61,13 +61,16 @@ def mollified_weights(
     centres: Array,
     radius: float,
     n_nodes: int,
+    centre_elements: NDArray[np.int64] | None = None,
 ) -> sp.csr_matrix:
     """Weights W (k, n) of the mollified evaluation at ``centres`` (k, 3) mm in ``locator``'s mesh.
 
     Row j holds ``w_a(c_j)``; each row sums to 1. A centre whose whole ball lies outside the
     mesh raises ``ValueError``. Deterministic; vectorized over centres and lattice points.
+    ``centre_elements`` (k,), optional: an element at or near each centre (where the look-ups
+    of its ball start; default: located).
     """
-    return mollified_weights_for_radii(locator, centres, (radius,), n_nodes)[0]
+    return mollified_weights_for_radii(locator, centres, (radius,), n_nodes, centre_elements)[0]
 
 
 def mollified_weights_for_radii(
@@ -75,18 +78,23 @@ def mollified_weights_for_radii(
     centres: Array,
     radii: tuple[float, ...],
     n_nodes: int,
+    centre_elements: NDArray[np.int64] | None = None,
 ) -> list[sp.csr_matrix]:
     """:func:`mollified_weights` at the same ``centres`` (k, 3) mm for each of ``radii`` (mm).
 
-    The quadrature points of every ball are located in one query of ``locator``.
+    The quadrature points of every ball are located in one query of ``locator``: walked to
+    from the element of their centre (:meth:`~needleplan.mesh.locate.PointLocator.locate_from`).
     """
     c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
     rules = [ball_quadrature(r) for r in radii]
     pts = np.concatenate(
         [(c[:, None, :] + off[None, :, :]).reshape(-1, 3) for off, _ in rules], axis=0
     )
-    # each ball's points are walked to from the element of its centre (a few steps each)
-    centre_elements, _, _ = locator.locate_nearest(c, tol=1e-9)
+    if centre_elements is None:
+        centre_elements, _, _ = locator.locate_nearest(c, tol=1e-9)
+    centre_elements = np.asarray(centre_elements, dtype=np.int64).reshape(-1)
+    if centre_elements.shape[0] != c.shape[0]:
+        raise ValueError(f"centre_elements must have shape ({c.shape[0]},)")
     seeds = np.concatenate([np.repeat(centre_elements, off.shape[0]) for off, _ in rules])
     elem_all, bary_all, inside_all = locator.locate_from(pts, seeds, tol=1e-9)
     out = []

@@ -384,7 +384,12 @@ class PointLocator:
         return elements, bary, inside
 
     def locate_displaced(
-        self, displacement: ArrayLike, points: ArrayLike, tol: float = 1e-9, iterations: int = 8
+        self,
+        displacement: ArrayLike,
+        points: ArrayLike,
+        tol: float = 1e-9,
+        iterations: int = 8,
+        seeds: ArrayLike | None = None,
     ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.bool_]]:
         """:meth:`locate_nearest` in the displaced configuration ``nodes + displacement``.
 
@@ -398,6 +403,9 @@ class PointLocator:
             As in :meth:`locate_nearest`.
         iterations : int
             Fixed-point iterations tried before the whole displaced mesh is searched.
+        seeds : array_like of int, shape (p,), optional
+            Reference elements near the points' reference positions: the first guesses are
+            walked to from them (:meth:`locate_from`) instead of searched for.
 
         Returns
         -------
@@ -423,7 +431,8 @@ class PointLocator:
         inside = np.zeros(n_p, dtype=bool)
         todo = np.flatnonzero(np.all(np.abs(p) < 1e150, axis=1))
         guess = p[todo].copy()
-        seeds: NDArray[np.int64] | None = None  # the last guesses' elements (walks start there)
+        # the last guesses' elements (walks start there)
+        seeds = None if seeds is None else np.asarray(seeds, dtype=np.int64).reshape(-1)[todo]
         for _ in range(max(0, int(iterations))):
             if not todo.size:
                 break
