@@ -245,3 +245,26 @@ def test_walking_from_seeds_finds_what_the_search_finds(phantom, locator, monkey
         np.testing.assert_array_equal(el[~ins], el_s[~ins])
     with pytest.raises(ValueError, match="seeds"):
         locator.locate_from(pts, centre_el)
+
+
+def test_the_compiled_walk_takes_the_numpy_walks_steps(phantom, locator):
+    """walk_to_points compiled (numba) and as a numpy loop: the same elements and outcomes,
+    barycentrics equal to round-off, including walks cut short and points outside."""
+    pytest.importorskip("numba")
+    from needleplan.mesh.walk import walk_to_points
+
+    rng = np.random.default_rng(11)
+    lo, hi = phantom.nodes.min(axis=0) - 5.0, phantom.nodes.max(axis=0) + 5.0
+    pts = rng.uniform(lo, hi, (500, 3))
+    seeds = rng.integers(-1, phantom.n_elements, pts.shape[0])
+    args = (locator._inv, locator._origin, locator._neighbours, pts, seeds)
+    for steps in (48, 3):
+        el_c, lam_c, ok_c = walk_to_points(*args, max_steps=steps, compiled=True)
+        el_n, lam_n, ok_n = walk_to_points(*args, max_steps=steps, compiled=False)
+        np.testing.assert_array_equal(ok_c, ok_n)
+        assert 0 < ok_c.sum() < pts.shape[0]
+        np.testing.assert_array_equal(el_c[ok_c], el_n[ok_n])
+        np.testing.assert_allclose(lam_c[ok_c], lam_n[ok_n], rtol=0, atol=1e-12)
+    assert not ok_c[seeds < 0].any()
+    with pytest.raises(ValueError, match="below"):
+        locator.locate_from(pts[:2], np.array([0, phantom.n_elements]))

@@ -13,6 +13,7 @@ from scipy.spatial import cKDTree
 
 from needleplan.errors import InputError, PointOutsideMeshError
 from needleplan.mesh.tetmesh import _format_indices
+from needleplan.mesh.walk import walk_to_points
 
 __all__ = ["PointLocator", "PointOutsideMeshError", "barycentric_coordinates", "interpolate"]
 
@@ -361,23 +362,13 @@ class PointLocator:
         el = np.asarray(seeds, dtype=np.int64).reshape(-1).copy()
         if el.shape[0] != p.shape[0]:
             raise InputError(f"seeds must have shape ({p.shape[0]},), got {el.shape}")
-        n_p = p.shape[0]
-        elements = np.zeros(n_p, dtype=np.int64)
-        bary = np.zeros((n_p, 4))
-        inside = np.zeros(n_p, dtype=bool)
-        walking = np.flatnonzero(np.all(np.abs(p) < 1e150, axis=1) & (el >= 0))
-        el_w = el[walking]
-        for _ in range(max(1, int(max_steps))):
-            if not walking.size:
-                break
-            lam = _barycentric_from_inverse(self._inverses(el_w), self._origin[el_w], p[walking])
-            worst = np.argmin(lam, axis=1)
-            ok = lam[np.arange(walking.size), worst] >= -tol
-            done = walking[ok]
-            elements[done], bary[done], inside[done] = el_w[ok], lam[ok], True
-            nxt = self._neighbours[el_w[~ok], worst[~ok]]
-            on = nxt >= 0  # the others left the mesh: searched for below
-            walking, el_w = walking[~ok][on], nxt[on]
+        if el.size and int(el.max()) >= self.n_elements:
+            raise InputError(f"seeds must be element indices below {self.n_elements}")
+        if not self._have.all():  # a lazy locator: a walk may try any element
+            self._inverses(np.arange(self.n_elements))
+        elements, bary, inside = walk_to_points(
+            self._inv, self._origin, self._neighbours, p, el, tol, max_steps
+        )
         rest = np.flatnonzero(~inside)
         if rest.size:
             elements[rest], bary[rest], inside[rest] = self.locate_nearest(p[rest], tol)

@@ -1,0 +1,134 @@
+"""Visibility walks in a tet mesh: from a seed element, across faces, to the element of a point.
+
+Each step computes the point's barycentric coordinates in the current element (from its inverse
+edge matrix) and moves to the neighbour across the face of the most negative one; a walk ends
+when every coordinate is at least ``-tol`` (the point is in the element), when it would leave
+the mesh (no neighbour), or after ``max_steps`` steps. :func:`walk_to_points` runs compiled
+when numba is installed (``pip install 'needleplan[fast]'``; ``NEEDLEPLAN_NUMBA=0`` switches it
+off) and as a numpy loop over the walks still going otherwise: the same steps, so the same
+elements, and barycentric coordinates equal to round-off.
+
+Units: coordinates in mm; barycentric coordinates are dimensionless and sum to 1.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["walk_to_points"]
+
+_COMPILED: Any = None
+_TRIED = False
+
+
+def _compile() -> Any:
+    import numba
+
+    @numba.njit(cache=True, nogil=True)
+    def walk(inv, origin, neighbours, points, seeds, tol, max_steps, elements, bary, done):
+        for k in range(points.shape[0]):
+            e = seeds[k]
+            x0, x1, x2 = points[k, 0], points[k, 1], points[k, 2]
+            if e < 0 or not (abs(x0) < 1e150 and abs(x1) < 1e150 and abs(x2) < 1e150):
+                continue
+            for _ in range(max_steps):
+                d0, d1, d2 = x0 - origin[e, 0], x1 - origin[e, 1], x2 - origin[e, 2]
+                l1 = inv[e, 0, 0] * d0 + inv[e, 0, 1] * d1 + inv[e, 0, 2] * d2
+                l2 = inv[e, 1, 0] * d0 + inv[e, 1, 1] * d1 + inv[e, 1, 2] * d2
+                l3 = inv[e, 2, 0] * d0 + inv[e, 2, 1] * d1 + inv[e, 2, 2] * d2
+                l0 = 1.0 - (l1 + l2 + l3)
+                worst, lowest = 0, l0
+                if l1 < lowest:
+                    worst, lowest = 1, l1
+                if l2 < lowest:
+                    worst, lowest = 2, l2
+                if l3 < lowest:
+                    worst, lowest = 3, l3
+                if lowest >= -tol:
+                    elements[k] = e
+                    bary[k, 0], bary[k, 1], bary[k, 2], bary[k, 3] = l0, l1, l2, l3
+                    done[k] = True
+                    break
+                e = neighbours[e, worst]
+                if e < 0:
+                    break
+
+    return walk
+
+
+def _compiled() -> Any:
+    global _COMPILED, _TRIED
+    if not _TRIED:
+        _TRIED = True
+        try:
+            _COMPILED = _compile()
+        except ImportError:
+            _COMPILED = None
+    return _COMPILED
+
+
+def walk_to_points(
+    inverses: NDArray[np.float64],
+    origins: NDArray[np.float64],
+    neighbours: NDArray[np.int64],
+    points: NDArray[np.float64],
+    seeds: NDArray[np.int64],
+    tol: float = 1e-9,
+    max_steps: int = 48,
+    compiled: bool | None = None,
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.bool_]]:
+    """Walk from ``seeds`` (p,) to ``points`` (p, 3) mm.
+
+    Parameters
+    ----------
+    inverses : (m, 3, 3)
+        Inverse edge matrices of every element (edges ``x1 - x0, x2 - x0, x3 - x0`` as columns).
+    origins : (m, 3) mm
+        Each element's first vertex.
+    neighbours : (m, 4) int
+        Face neighbours (:func:`needleplan.mesh.locate.face_neighbours`).
+    compiled : None (numba if installed), True or False
+        Which implementation; both take the same steps.
+
+    Returns
+    -------
+    elements (p,), bary (p, 4) and done (p,): the element each finished walk ended in and the
+    point's barycentric coordinates there; ``done`` is False for walks that left the mesh, ran
+    out of steps or started from no element (seed < 0) or a non-finite point.
+    """
+    p = np.ascontiguousarray(points, dtype=np.float64)
+    el = np.ascontiguousarray(seeds, dtype=np.int64)
+    n_p = p.shape[0]
+    elements = np.zeros(n_p, dtype=np.int64)
+    bary = np.zeros((n_p, 4))
+    done = np.zeros(n_p, dtype=bool)
+    use = compiled
+    if use is None:
+        use = os.environ.get("NEEDLEPLAN_NUMBA", "1") != "0" and _compiled() is not None
+    if use:
+        kernel = _compiled()
+        if kernel is None:
+            raise ImportError("the compiled walk needs numba: pip install 'needleplan[fast]'")
+        steps = int(max_steps)
+        kernel(inverses, origins, neighbours, p, el, float(tol), steps, elements, bary, done)
+        return elements, bary, done
+    walking = np.flatnonzero(np.all(np.abs(p) < 1e150, axis=1) & (el >= 0))
+    el_w = el[walking]
+    for _ in range(max(1, int(max_steps))):
+        if not walking.size:
+            break
+        d = p[walking] - origins[el_w]
+        lam = np.einsum("pij,pj->pi", inverses[el_w], d)
+        lam = np.concatenate([1.0 - lam.sum(axis=1, keepdims=True), lam], axis=1)
+        worst = np.argmin(lam, axis=1)
+        ok = lam[np.arange(walking.size), worst] >= -tol
+        finished = walking[ok]
+        elements[finished], bary[finished], done[finished] = el_w[ok], lam[ok], True
+        nxt = neighbours[el_w[~ok], worst[~ok]]
+        on = nxt >= 0
+        walking, el_w = walking[~ok][on], nxt[on]
+    return elements, bary, done
