@@ -124,3 +124,29 @@ def _shear(bottom, top, s):
     vals = np.zeros((bottom.size + top.size, 3))
     vals[bottom.size :] = [s, 0.0, -0.1 * s]
     return vals
+
+
+def test_mixing_is_the_least_squares_step_also_for_dependent_differences():
+    """The Gram-matrix solve gives lstsq's step: for independent differences, and with a
+    repeated difference (rank-deficient dG) the minimum-norm one."""
+    rng = np.random.default_rng(3)
+    n = 50
+    xs = [rng.normal(size=n) for _ in range(4)]
+    gs = [rng.normal(size=n) for _ in range(4)]
+    # the fourth difference repeats the second: dG has rank 3 of 4
+    xs.append(xs[3] + (xs[2] - xs[1]))
+    gs.append(gs[3] + (gs[2] - gs[1]))
+    mix = AndersonMixing(depth=4)
+    for x, g in zip(xs, gs, strict=True):
+        d = mix.step(x, g)
+    dX = np.column_stack([b - a for a, b in zip(xs, xs[1:], strict=False)])
+    dG = np.column_stack([b - a for a, b in zip(gs, gs[1:], strict=False)])
+    gamma, *_ = np.linalg.lstsq(dG, gs[-1], rcond=1e-7)
+    assert np.linalg.matrix_rank(dG) == 3
+    np.testing.assert_allclose(d, gs[-1] - (dX + dG) @ gamma, atol=1e-10)
+    # fully independent differences: the same as lstsq at its default cut-off
+    mix = AndersonMixing(depth=3)
+    for x, g in zip(xs[:4], gs[:4], strict=True):
+        d = mix.step(x, g)
+    gamma, *_ = np.linalg.lstsq(dG[:, :3], gs[3], rcond=None)
+    np.testing.assert_allclose(d, gs[3] - (dX[:, :3] + dG[:, :3]) @ gamma, atol=1e-10)

@@ -43,12 +43,14 @@ class AndersonMixing:
         self._g: Array | None = None  # its plain step, (n,)
         self._dx: list[Array] = []
         self._dg: list[Array] = []
+        self._gram = np.zeros((0, 0))  # dG^T dG of the differences held, (size, size)
 
     def reset(self) -> None:
         """Forget the history (the map changed: a new factorization or new constraints)."""
         self._x = self._g = None
         self._dx.clear()
         self._dg.clear()
+        self._gram = np.zeros((0, 0))
 
     def restart(self) -> None:
         """Forget the last iterate, keep the differences.
@@ -65,21 +67,43 @@ class AndersonMixing:
         return len(self._dx)
 
     def step(self, x: Array, g: Array) -> Array:
-        """The mixed step at iterate ``x`` (n,) with plain step ``g`` (n,); records both."""
+        """The mixed step at iterate ``x`` (n,) with plain step ``g`` (n,); records both.
+
+        The least-squares problem is solved through the Gram matrix ``dG^T dG`` (m x m, kept
+        up to date: m dot products per step), with the directions of its eigenvalues below
+        ``1e-14`` of the largest left out (``dG`` singular values below 1e-7 of the largest).
+        """
         if self._x is not None and self._g is not None:
-            self._dx.append(x - self._x)
-            self._dg.append(g - self._g)
-            if len(self._dx) > self.depth:
+            dg = g - self._g
+            if len(self._dx) == self.depth:
                 del self._dx[0], self._dg[0]
+                self._gram = self._gram[1:, 1:]
+            row = np.array([float(d @ dg) for d in self._dg] + [float(dg @ dg)])
+            m = row.size
+            gram = np.empty((m, m))
+            gram[: m - 1, : m - 1] = self._gram
+            gram[m - 1, :] = row
+            gram[:, m - 1] = row
+            self._gram = gram
+            self._dx.append(x - self._x)
+            self._dg.append(dg)
         self._x, self._g = x.copy(), g.copy()
         if not self._dx:
             return g
-        dG = np.column_stack(self._dg)
-        gamma, *_ = np.linalg.lstsq(dG, g, rcond=1e-10)
-        d = g - (np.column_stack(self._dx) + dG) @ gamma
+        lam, V = np.linalg.eigh(self._gram)
+        keep = lam > 1e-14 * max(float(lam[-1]), 0.0)
+        if not keep.any():
+            gamma = np.zeros(lam.size)
+        else:
+            rhs = np.array([float(d @ g) for d in self._dg])
+            Vk = V[:, keep]
+            gamma = Vk @ ((Vk.T @ rhs) / lam[keep])
+        d = g.copy()
+        for c, dx, dg_ in zip(gamma, self._dx, self._dg, strict=True):
+            d -= c * (dx + dg_)
         longest = self.max_growth * float(np.linalg.norm(g))
         if not (np.all(np.isfinite(d)) and float(np.linalg.norm(d)) <= longest):
-            self._dx.clear()
-            self._dg.clear()
+            self.reset()
+            self._x, self._g = x.copy(), g.copy()
             return g
         return d
