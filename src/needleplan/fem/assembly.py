@@ -13,7 +13,8 @@ from numpy.typing import NDArray
 
 from needleplan.errors import MeshError
 from needleplan.fem.compiled import kernel_for
-from needleplan.fem.materials import Material, jacobian
+from needleplan.fem.materials import Material, NeoHookean, jacobian
+from needleplan.fem.soa import ComponentMajor, deviatoric_forces
 
 Array = NDArray[np.float64]
 
@@ -117,6 +118,7 @@ class Assembler:
         """Set (or move) the reference coordinates (n, 3) mm; the pattern is unchanged."""
         self.reference_nodes = np.array(nodes, dtype=np.float64)
         self.G, self.V = shape_gradients(self.reference_nodes, self.tets)
+        self._by_component: ComponentMajor | None = None  # built on first use
         # Size of the nodal forces that a unit strain produces: the round-off floor of residuals.
         w = ((self.lam + 2 * self.mu) * self.V)[:, None, None] * np.abs(self.G)
         per_dof = np.bincount(
@@ -135,7 +137,7 @@ class Assembler:
     # ------------------------------------------------------------------ kinematics
     def deformation_gradient(self, u: Array) -> Array:
         """F (m, 3, 3) for nodal displacements u (n, 3) mm."""
-        ue = u.reshape(-1, 3)[self.tets]  # (m, 4, 3)
+        ue = np.take(u.reshape(-1, 3), self.tets, axis=0)  # (m, 4, 3)
         return np.eye(3) + np.matmul(ue.swapaxes(1, 2), self.G)
 
     def jacobians(self, u: Array) -> Array:
@@ -143,10 +145,22 @@ class Assembler:
         return jacobian(self.deformation_gradient(u))
 
     # ------------------------------------------------------------------ global quantities
+    def component_major(self) -> ComponentMajor:
+        """The element arrays by component (:mod:`needleplan.fem.soa`), built once."""
+        if self._by_component is None:
+            self._by_component = ComponentMajor.of(self.tets, self.G)
+        return self._by_component
+
     def internal_force(self, u: Array) -> Array:
         """Internal nodal forces (3n,) N; raises ElementInversionError where J <= 0."""
         if (compiled := kernel_for(self)) is not None:  # numba, when installed
             return compiled(u, False)[0]
+        if type(self.material) is NeoHookean:  # component-major numpy forces
+            cm = self.component_major()
+            f, J, s_ = deviatoric_forces(cm, u, self.mu)
+            f += (self.lam * J * (J - 1.0)) * s_
+            f *= self.V
+            return cm.scatter(f, self.n_dofs)
         F = self.deformation_gradient(u)
         f, _ = self.material.element_kernels(F, self.G, self.lam, self.mu, want_tangent=False)
         fe = (f * self.V[:, None, None]).reshape(-1, 12)

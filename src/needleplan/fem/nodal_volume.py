@@ -35,7 +35,8 @@ from numpy.typing import NDArray
 from needleplan.fem.assembly import Assembler, csr_pattern
 from needleplan.fem.compiled import PressureKernels, pressure_kernels_for
 from needleplan.fem.condensed import CondensedParts, attach_parts
-from needleplan.fem.materials import Material, isotropic_stiffness
+from needleplan.fem.materials import Material, NeoHookean, isotropic_stiffness
+from needleplan.fem.soa import deviatoric_forces
 
 Array = NDArray[np.float64]
 
@@ -154,6 +155,13 @@ class NodalVolumeAssembler(Assembler):
         """Internal nodal forces (3n,) N."""
         if (kern := self._compiled()) is not None:  # numba, when installed
             return self._compiled_terms(kern, u, False)[0]
+        if type(self.material) is NeoHookean:  # component-major numpy forces
+            cm = self.component_major()
+            f_dev, J, s = deviatoric_forces(cm, u, self.mu)
+            pbar = self._element_pressure(self._average(J - 1.0), J - 1.0)
+            f_dev += (pbar * J) * s
+            f_dev *= self.V
+            return cm.scatter(f_dev, self.n_dofs)
         F = self.deformation_gradient(u)
         f, _ = self.material.element_kernels(F, self.G, self._zero, self.mu, want_tangent=False)
         theta, dtheta, _ = self.material.volumetric_measure(F, self.G, want_second=False)
