@@ -70,9 +70,17 @@ def test_convergence_cli_writes_study(tmp_path):
     assert kinds == ["coarse_plan", "plan", "unoptimized"]
     sm = data["summary"]["5"]
     assert len(sm["h_mm"]) == 3 and sm["h_mm"][0] > sm["h_mm"][-1]
-    # the base-mesh plan inserted into the base mesh reproduces the plan's own error
+    # the base-mesh plan inserted into the base mesh reproduces the plan's own error: the
+    # pose rebuilt from the plan's parameters equals the planned one to round-off (the
+    # parameters -> pose map is not an exact inverse at the last bit), and the insertion's
+    # answers are determined to the Newton tolerance (a 1e-15 change of the pose moves the
+    # targets by about 1e-8 mm), so the errors agree to that, not bitwise
     base_plan = sm["plans"]["1.0"]
-    assert sm["coarse_plan_error_mm"]["1.0"] == pytest.approx(base_plan["error_mm"], abs=1e-9)
+    coarse = next(
+        t for t in data["tasks"] if t["kind"] == "coarse_plan" and t["refinement"] == 1.0
+    )
+    np.testing.assert_allclose(coarse["parameters"], base_plan["parameters"], atol=1e-9)
+    assert sm["coarse_plan_error_mm"]["1.0"] == pytest.approx(base_plan["error_mm"], abs=1e-6)
     assert (out / "convergence.png").stat().st_size > 1000
     assert "extrapolated" in (out / "convergence.md").read_text()
 

@@ -116,10 +116,10 @@ class EmbeddedInsertion(RunState):
         self.anchor = np.zeros(0)  # needle coordinate of STUCK/TIP stations, mm
         self.direction = np.zeros(0)  # +1 / -1: the needle's slip relative to a SLIP station
         self.born = 0  # number of shaft stations born (birth positions j * spacing, j >= 1)
+        self.last_element: int | None = None  # reference element of the last point mapped
         # The springs' vectors, fixed at each station's birth: column 3 j is w_j (x) v (axial,
         # contact ball), columns 3 j + 1, 3 j + 2 are wn_j (x) q (normal ball, q the normal
         # basis); and their reference values (k, 3): v . W_j X, q . Wn_j X.
-        self.last_element: int | None = None  # reference element of the last point mapped
         self.spring_columns = sp.csc_matrix((3 * self.n, 0))
         self.spring_reference = np.zeros((0, 3))
         self.cut_weights: sp.csr_matrix | None = None
