@@ -22,7 +22,7 @@ so an element stiffness needs only the spatial shape-function gradients ``H G``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -255,19 +255,32 @@ def isotropic_stiffness(G: Array, s: Array, mu: Array, c1: Array, c2: Array) -> 
     return K
 
 
-def inverse_and_determinant(F: Array) -> tuple[Array, Array]:
-    """Inverse (m, 3, 3) and determinant (m,) of 3 x 3 matrices by cofactors (vectorized)."""
-    a, b, c = F[:, 0, 0], F[:, 0, 1], F[:, 0, 2]
-    d, e, f = F[:, 1, 0], F[:, 1, 1], F[:, 1, 2]
-    g, h, i = F[:, 2, 0], F[:, 2, 1], F[:, 2, 2]
+def adjugate_and_determinant(rows: Any) -> tuple[list[list[Array]], Array]:
+    """Entries of the adjugates and the determinants of 3 x 3 matrices (cofactors).
+
+    ``rows[i][j]`` is entry (i, j) of every matrix, an array of any shape (element-major
+    strided views or contiguous component arrays alike); returns ``adj[i][j]`` of that shape
+    and the determinants: the inverse is ``adj / det``.
+    """
+    (a, b, c), (d, e, f), (g, h, i) = rows
     A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
-    det = a * A + b * B + c * C
-    adj = np.empty_like(F)
-    adj[:, 0, 0], adj[:, 1, 0], adj[:, 2, 0] = A, B, C
-    adj[:, 0, 1], adj[:, 1, 1], adj[:, 2, 1] = c * h - b * i, a * i - c * g, b * g - a * h
-    adj[:, 0, 2], adj[:, 1, 2], adj[:, 2, 2] = b * f - c * e, c * d - a * f, a * e - b * d
+    adj = [
+        [A, c * h - b * i, b * f - c * e],
+        [B, a * i - c * g, c * d - a * f],
+        [C, b * g - a * h, a * e - b * d],
+    ]
+    return adj, a * A + b * B + c * C
+
+
+def inverse_and_determinant(F: Array) -> tuple[Array, Array]:
+    """Inverse (m, 3, 3) and determinant (m,) of 3 x 3 matrices by cofactors (vectorized).
+
+    Computed by component (each entry a contiguous (m,) array), then laid out element-major.
+    """
+    adj, det = adjugate_and_determinant(np.ascontiguousarray(np.moveaxis(F, 0, -1)))
     with np.errstate(divide="ignore", invalid="ignore"):
-        return adj / det[:, None, None], det
+        inv = np.array(adj) / det
+    return np.ascontiguousarray(np.moveaxis(inv, -1, 0)), det
 
 
 # ---------------------------------------------------------------------------------------------

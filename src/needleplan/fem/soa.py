@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from needleplan.fem.materials import _check_positive
+from needleplan.fem.materials import _check_positive, adjugate_and_determinant
 
 Array = NDArray[np.float64]
 
@@ -79,19 +79,9 @@ def deviatoric_forces(cm: ComponentMajor, u: Array, mu: Array) -> tuple[Array, A
     F[0, 0] += 1.0
     F[1, 1] += 1.0
     F[2, 2] += 1.0
-    (a, b, c), (d, e, f), (g, h, i) = F
-    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
-    J = a * A + b * B + c * C
+    adj, J = adjugate_and_determinant(F)
     _check_positive(J)
-    inv_J = 1.0 / J
-    Finv = np.empty_like(F)  # cofactor inverse
-    Finv[0, 0], Finv[1, 0], Finv[2, 0] = A * inv_J, B * inv_J, C * inv_J
-    Finv[0, 1] = (c * h - b * i) * inv_J
-    Finv[1, 1] = (a * i - c * g) * inv_J
-    Finv[2, 1] = (b * g - a * h) * inv_J
-    Finv[0, 2] = (b * f - c * e) * inv_J
-    Finv[1, 2] = (c * d - a * f) * inv_J
-    Finv[2, 2] = (a * e - b * d) * inv_J
+    Finv = np.array(adj) / J  # (3, 3, m)
     s = np.einsum("ajm,jim->aim", cm.G_t, Finv)
     f_dev = np.einsum("ajm,ijm->aim", cm.G_t, F)
     f_dev -= s

@@ -12,7 +12,8 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from needleplan.errors import InputError, PointOutsideMeshError
-from needleplan.mesh.tetmesh import _format_indices
+from needleplan.mesh.tetmesh import _format_indices, face_keys
+from needleplan.mesh.walk import barycentric_from_inverse as _barycentric_from_inverse
 from needleplan.mesh.walk import walk_to_points
 
 __all__ = ["PointLocator", "PointOutsideMeshError", "barycentric_coordinates", "interpolate"]
@@ -25,14 +26,6 @@ def _as_points(points: ArrayLike) -> NDArray[np.float64]:
     if p.ndim != 2 or p.shape[1] != 3:
         raise InputError(f"points must have shape (p, 3), got {p.shape}")
     return p
-
-
-def _barycentric_from_inverse(
-    inv: NDArray[np.float64], origin: NDArray[np.float64], points: NDArray[np.float64]
-) -> NDArray[np.float64]:
-    """Barycentrics (..., 4) of points (..., 3) given inverse edge matrices (..., 3, 3)."""
-    lam = np.einsum("...ij,...j->...i", inv, points - origin)
-    return np.concatenate([1.0 - lam.sum(axis=-1, keepdims=True), lam], axis=-1)
 
 
 def _edge_matrices(x: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -61,11 +54,7 @@ def face_neighbours(tets: NDArray[np.int64]) -> NDArray[np.int64]:
     m = t.shape[0]
     opposite = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
     faces = np.sort(t[:, opposite], axis=2).reshape(-1, 3)  # (4m, 3), face 4 e + i
-    n = int(t.max()) + 1 if t.size else 1
-    if n <= 2_000_000:  # one int64 per face (n^3 < 2^63)
-        keys = (faces[:, 0] * n + faces[:, 1]) * n + faces[:, 2]
-    else:
-        keys = np.unique(faces, axis=0, return_inverse=True)[1].reshape(-1)
+    keys = face_keys(faces, int(t.max()) + 1 if t.size else 1)
     order = np.argsort(keys, kind="stable")
     pair = np.flatnonzero(keys[order][1:] == keys[order][:-1])  # order[k] ~ order[k + 1]
     out = np.full(4 * m, -1, dtype=np.int64)
@@ -216,6 +205,7 @@ class PointLocator:
             self._have = np.ones(m, dtype=bool)
         self._origin = x[:, 0, :]
         self._neighbours_value: NDArray[np.int64] | None = None
+        self._all_inverses = not lazy  # every element's inverse computed
         self._tree_value: cKDTree | None = None if lazy else cKDTree(self._centroids)
 
     @property
@@ -364,8 +354,9 @@ class PointLocator:
             raise InputError(f"seeds must have shape ({p.shape[0]},), got {el.shape}")
         if el.size and int(el.max()) >= self.n_elements:
             raise InputError(f"seeds must be element indices below {self.n_elements}")
-        if not self._have.all():  # a lazy locator: a walk may try any element
+        if not self._all_inverses:  # a lazy locator: a walk may try any element
             self._inverses(np.arange(self.n_elements))
+            self._all_inverses = True
         elements, bary, inside = walk_to_points(
             self._inv, self._origin, self._neighbours, p, el, tol, max_steps
         )
@@ -422,7 +413,7 @@ class PointLocator:
         inside = np.zeros(n_p, dtype=bool)
         todo = np.flatnonzero(np.all(np.abs(p) < 1e150, axis=1))
         guess = p[todo].copy()
-        # the last guesses' elements (walks start there)
+        # where the walks start: the given seeds, then each guess's element (None: searches)
         seeds = None if seeds is None else np.asarray(seeds, dtype=np.int64).reshape(-1)[todo]
         for _ in range(max(0, int(iterations))):
             if not todo.size:

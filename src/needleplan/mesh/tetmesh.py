@@ -34,6 +34,19 @@ def _format_indices(idx: NDArray[np.int64], limit: int = 8) -> str:
     return f"{shown}{more}"
 
 
+def face_keys(sorted_faces: NDArray[np.int64], n_nodes: int) -> NDArray[np.int64]:
+    """One int64 (f,) per triangle (f, 3) of ascending node indices: equal keys, equal faces.
+
+    ``(a n + b) n + c`` while ``n^3 < 2^63`` (n <= 2 000 000 nodes: a 1-d sort instead of a
+    row sort), else the faces' ranks among the distinct faces.
+    """
+    s = np.asarray(sorted_faces, dtype=np.int64)
+    n = max(int(n_nodes), 1)
+    if n <= 2_000_000:
+        return (s[:, 0] * n + s[:, 1]) * n + s[:, 2]
+    return np.unique(s, axis=0, return_inverse=True)[1].reshape(-1)
+
+
 @dataclass(frozen=True, eq=False)
 class TetMesh:
     """A mesh of linear (4-node) tetrahedra.
@@ -192,13 +205,8 @@ class TetMesh:
     def boundary_faces(self) -> NDArray[np.int64]:
         """Triangles (k, 3) on the boundary, oriented with outward normals."""
         faces = self.tets[:, TET_FACES].reshape(-1, 3)
-        s = np.sort(faces, axis=1).astype(np.int64)
-        n = max(int(self.n_nodes), 1)
-        if n <= 2_000_000:  # one int64 per face (n^3 < 2^63): a 1-d sort, not a row sort
-            key = (s[:, 0] * n + s[:, 1]) * n + s[:, 2]
-            _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
-        else:
-            _, inverse, counts = np.unique(s, axis=0, return_inverse=True, return_counts=True)
+        key = face_keys(np.sort(faces, axis=1), self.n_nodes)
+        _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
         return faces[counts[inverse.reshape(-1)] == 1]
 
     def boundary_nodes(self) -> NDArray[np.int64]:

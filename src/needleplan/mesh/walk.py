@@ -19,10 +19,18 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["walk_to_points"]
+__all__ = ["barycentric_from_inverse", "walk_to_points"]
 
 _COMPILED: Any = None
 _TRIED = False
+
+
+def barycentric_from_inverse(
+    inv: NDArray[np.float64], origin: NDArray[np.float64], points: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Barycentrics (..., 4) of points (..., 3) given inverse edge matrices (..., 3, 3)."""
+    lam = np.einsum("...ij,...j->...i", inv, points - origin)
+    return np.concatenate([1.0 - lam.sum(axis=-1, keepdims=True), lam], axis=-1)
 
 
 def _compile() -> Any:
@@ -121,9 +129,7 @@ def walk_to_points(
     for _ in range(max(1, int(max_steps))):
         if not walking.size:
             break
-        d = p[walking] - origins[el_w]
-        lam = np.einsum("pij,pj->pi", inverses[el_w], d)
-        lam = np.concatenate([1.0 - lam.sum(axis=1, keepdims=True), lam], axis=1)
+        lam = barycentric_from_inverse(inverses[el_w], origins[el_w], p[walking])
         worst = np.argmin(lam, axis=1)
         ok = lam[np.arange(walking.size), worst] >= -tol
         finished = walking[ok]
