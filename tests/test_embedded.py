@@ -17,6 +17,7 @@ from needleplan.fem.mollifier import (
     ball_support_pattern,
     mollified_weights,
     mollified_weights_for_radii,
+    unique_rows,
 )
 from needleplan.insertion import InsertionError, InsertionSettings, simulate_insertion
 from needleplan.mesh.locate import PointLocator
@@ -114,6 +115,23 @@ def test_ball_support_pattern_is_the_weights_pattern_on_the_lattice_and_local_of
     dist = np.linalg.norm(mesh.nodes[B.indices] - centres[rows], axis=1)
     assert dist.max() <= r + h + diameter
     assert np.all(np.diff(B.indptr) > 0)
+
+
+def test_unique_rows_is_numpys_row_unique():
+    rng = np.random.default_rng(3)
+    rows = rng.integers(-7, 5, size=(4000, 3))
+    want, inverse = np.unique(rows, axis=0, return_inverse=True)
+    got, which = unique_rows(rows)
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(which, inverse.reshape(-1))
+    np.testing.assert_array_equal(got[which], rows)
+    # spans too wide to pack into one int64: the row-wise unique
+    wide = np.array([[0, 0, 0], [2**40, -(2**40), 3], [0, 0, 0], [-(2**40), 2**40, 1]])
+    got, which = unique_rows(wide)
+    np.testing.assert_array_equal(got, np.unique(wide, axis=0))
+    np.testing.assert_array_equal(got[which], wide)
+    empty, which = unique_rows(np.zeros((0, 3), dtype=np.int64))
+    assert empty.shape == (0, 3) and which.shape == (0,)
 
 
 @pytest.fixture(scope="module")

@@ -120,6 +120,29 @@ def mollified_weights_for_radii(
     return out
 
 
+def unique_rows(index: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """``np.unique(index, axis=0, return_inverse=True)`` for integer rows (m, 3), faster.
+
+    Each row is packed into one int64 key in lexicographic order (the range of each column
+    bounds its digit), so a 1-D unique gives the same sorted rows and inverse; rows whose
+    packed key would overflow fall back to the row-wise unique.
+    """
+    index = np.asarray(index, dtype=np.int64)
+    if index.shape[0] == 0:
+        return index.reshape(0, index.shape[1]), np.zeros(0, dtype=np.int64)
+    low = index.min(axis=0)
+    span = index.max(axis=0) - low + 1
+    if float(np.prod(span.astype(np.float64))) >= 2.0**62:
+        lattice, which = np.unique(index, axis=0, return_inverse=True)
+        return lattice, which.reshape(-1)
+    shifted = index - low
+    key = shifted[:, 0]
+    for j in range(1, index.shape[1]):
+        key = key * span[j] + shifted[:, j]
+    _, first, which = np.unique(key, return_index=True, return_inverse=True)
+    return index[first], which.reshape(-1)
+
+
 def ball_support_pattern(
     locator: PointLocator,
     centres: Array,
@@ -142,7 +165,7 @@ def ball_support_pattern(
     offsets, _ = ball_quadrature(radius, per_radius)
     h = radius / per_radius
     index = np.rint((c[:, None, :] + offsets[None, :, :]) / h).astype(np.int64).reshape(-1, 3)
-    lattice, which = np.unique(index, axis=0, return_inverse=True)
+    lattice, which = unique_rows(index)
     elem, _, inside = locator.locate_nearest(lattice * h, tol=1e-9)
     which = which.reshape(-1)
     hit = inside[which]
