@@ -305,7 +305,9 @@ def insertion_benchmark(
     Command-line options (``argv``): ``--repeats``, ``--warmup``, ``--baseline-repeats``,
     ``--timeout-s``, ``--baseline-timeout-s`` (0: skip the baseline), ``--no-baseline``,
     ``--variants auto,scipy`` (linear solvers), ``--models paper,default`` (:data:`MODELS`:
-    the baseline's model, pinned, and the current default model).
+    the baseline's model, pinned, and the current default model), ``--threads N`` (BLAS/MKL
+    threads of the current runs; the baseline keeps one: its SuperLU has none), ``--name``
+    (results file stem).
     """
     import argparse
 
@@ -318,6 +320,8 @@ def insertion_benchmark(
     parser.add_argument("--no-baseline", action="store_true")
     parser.add_argument("--variants", default="auto,scipy")
     parser.add_argument("--models", default=models)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--name", default=name)
     parser.add_argument(
         "--max-memory-GB",
         type=float,
@@ -365,7 +369,11 @@ def insertion_benchmark(
     for key, label, src, solver, n, model, extra in variants:
         log(f"{name}: {label} x{n} ...")
         limit = args.baseline_timeout_s if key == "baseline" else args.timeout_s
-        rep = summarize(run_insertions(src, overrides + extra, solver, n, args.warmup, limit))
+        threads = 1 if key == "baseline" else max(1, args.threads)
+        rep = summarize(
+            run_insertions(src, overrides + extra, solver, n, args.warmup, limit, threads)
+        )
+        rep.update(threads=threads)
         rep.update(key=key, label=label, solver_name=solver, model=model)
         rows.append(rep)
         if "median_s" in rep:
@@ -387,7 +395,8 @@ def insertion_benchmark(
         f"# {title}",
         "",
         f"{info['date_utc']}, revision {info['revision']}, baseline {BASELINE_REV}, "
-        f"{info['cpus']} CPUs (load {info['load_avg_1min']:.1f} at start), one thread per run; "
+        f"{info['cpus']} CPUs (load {info['load_avg_1min']:.1f} at start), "
+        f"{_threads_text(args.threads)}; "
         f"`python benchmarks/{name}.py {' '.join(argv if argv is not None else sys.argv[1:])}`",
         "",
         f"Scenario: default with `{' '.join(overrides) or '(no overrides)'}`; the paper's "
@@ -406,6 +415,12 @@ def insertion_benchmark(
                 f"{r['targets_differ_from_baseline_mm']:.1e} mm; solver {r.get('solver')}"
             )
     payload = {"machine": info, "overrides": overrides, "rows": rows}
-    write_results(name, payload, md)
+    write_results(args.name, payload, md)
     print("\n".join(md))
     return payload
+
+
+def _threads_text(threads: int) -> str:
+    if threads <= 1:
+        return "one thread per run"
+    return f"{threads} BLAS/MKL threads per current run (the baseline one)"
