@@ -10,7 +10,9 @@ process; the solver then drives Pardiso's phases itself:
   of negative eigenvalues is reported (``Factor.negative_eigenvalues``). A matrix that is not
   symmetric (checked with random probes) is factored as a general one (type 11) instead;
 - Pardiso's default parameters (``pardisoinit``: METIS nested dissection, 2x2 pivots) with
-  zero-based indices;
+  zero-based indices, in conditional numerical reproducibility mode (``iparm(34)``, with the
+  sequential METIS ordering): results do not depend on the number of MKL threads, nor vary
+  from run to run with several (tested);
 - the symbolic analysis is kept per handle and reused (numeric phase only) when the next matrix
   has the same sparsity pattern;
 - a factorization's MKL memory is released as soon as its ``solve`` is dropped (the handle's
@@ -192,6 +194,13 @@ class _Handle:
         # always for symmetric indefinite matrices, which triples the cost of a solve; Newton
         # iterates anyway).
         self.iparm[7] = 0
+        # Conditional numerical reproducibility: the same factor and solutions, to the bit,
+        # whatever the number of MKL threads (one in parallel runs, every core in a single
+        # large one; without it two threads give other bits from run to run). It needs
+        # METIS's sequential nested dissection (pardisoinit's default, 3, is the OpenMP one,
+        # which is not reproducible); on one thread it is the same ordering.
+        self.iparm[1] = 2
+        self.iparm[33] = 1
         self.key = None
         self.factored = False
 
