@@ -46,9 +46,33 @@ def run_once(src: Path | None, workers: int, threads: int, extra: list[str]) -> 
     data = json.loads((out / "reproduce.json").read_text())
     shutil.rmtree(out.parent, ignore_errors=True)
     sims = sum(len(s["history"]) for s in data["sets"])
+    tasks = task_times(data)
+    busy = sum(t["wall_s"] for t in tasks)
     return {"wall_s": wall, "peak_rss_mib": usage.ru_maxrss / 1024.0,
             "last_errors_mm": [s["last_error_mm"] for s in data["sets"]],
-            "linefit_simulations": sims}
+            "linefit_simulations": sims, "tasks": tasks, "task_time_s": busy,
+            # the workers' share of the run spent in tasks (1: no idle worker, no overhead)
+            "parallel_efficiency": busy / (workers * wall) if wall > 0 else None}
+
+
+def task_times(data: dict) -> list[dict]:
+    """Every task's wall time (s) and simulation count from a reproduce.json."""
+    out = []
+    groups = [(k, v) for k, v in data.items() if isinstance(v, list)]
+    second = data.get("paper_resolution")
+    if isinstance(second, dict):
+        groups += [(f"paper_resolution.{k}", v) for k, v in second.items() if isinstance(v, list)]
+    for group, entries in groups:
+        for e in entries:
+            if not (isinstance(e, dict) and "wall_time_s" in e):
+                continue
+            n = e.get("n_simulations") or len(e.get("history", []) or [])
+            rob = e.get("robustness")
+            if isinstance(rob, dict):
+                n += len(rob.get("perturbations") or [])
+            out.append({"group": group, "set": e.get("set"), "wall_s": e["wall_time_s"],
+                        "simulations": n})
+    return out
 
 
 def main() -> None:
@@ -111,6 +135,16 @@ def main() -> None:
             f"| {base['median_s'] / r['median_s']:.2f}x | {r['peak_rss_mib']:.0f} "
             f"| {r['linefit_simulations']} | {errs} |"
         )
+    md.append("")
+    for r in rows:
+        run = r["runs"][0]
+        if run.get("tasks"):
+            n = sum(t["simulations"] for t in run["tasks"])
+            md.append(
+                f"- {r['label']}: {len(run['tasks'])} tasks, {n} simulations counted, "
+                f"{run['task_time_s']:.1f} s of task time on {args.workers} workers in "
+                f"{run['wall_s']:.1f} s (parallel efficiency {run['parallel_efficiency']:.2f})"
+            )
     write_results("bench_reproduce", {"machine": info, "rows": rows}, md)
     print("\n".join(md))
 
