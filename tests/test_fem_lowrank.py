@@ -5,7 +5,7 @@ import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from needleplan.fem.lowrank import CorrectedSolve, LowRankTerms
+from needleplan.fem.lowrank import CorrectedSolve, LowRankTerms, select_columns
 
 
 def _terms(keys, rng, n=40, nnz_per=6, weight=3.0):
@@ -115,3 +115,21 @@ def test_a_corrected_factor_solves_the_changed_matrix_exactly():
     cols = np.c_[diff.columns.toarray(), more.columns.toarray()]
     CorrectedSolve(base, cols, np.r_[diff.weights, more.weights], keys, cache)
     assert calls == [1]
+
+
+def test_selected_columns_are_scipys_column_slices_side_by_side():
+    rng = np.random.default_rng(4)
+    A = sp.random(50, 30, density=0.1, format="csc", random_state=1)
+    B = sp.random(50, 12, density=0.3, format="csc", random_state=2)
+    ia = rng.integers(0, 30, size=17)  # repeated and unsorted columns, some of them empty
+    ib = np.array([11, 0, 5])
+    got = select_columns((A, ia), (B, ib))
+    want = sp.hstack([A[:, ia], B[:, ib]], format="csc")
+    assert got.shape == want.shape == (50, 20)
+    np.testing.assert_array_equal(got.indptr, want.indptr)
+    np.testing.assert_array_equal(got.indices, want.indices)
+    np.testing.assert_array_equal(got.data, want.data)
+    empty = select_columns((A, np.zeros(0, dtype=np.int64)))
+    assert empty.shape == (50, 0) and empty.nnz == 0
+    with pytest.raises(ValueError, match="rows"):
+        select_columns((A, ia), (sp.csc_matrix((7, 3)), [0]))

@@ -39,7 +39,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from needleplan.fem.augmented import AugmentedAssembler
-from needleplan.fem.lowrank import LowRankTerms
+from needleplan.fem.lowrank import LowRankTerms, select_columns
 from needleplan.fem.memo import LastEvaluation
 from needleplan.fem.mollifier import (
     ball_support_pattern,
@@ -300,7 +300,7 @@ class EmbeddedInsertion(RunState):
         on = np.column_stack([held3, held3 | slip, held3 | slip])  # (k, 3) by key 3 j + q
         keys = np.flatnonzero(on.ravel())
         gap = np.column_stack([goal @ self.v, goal @ self.normal_basis]) - self.spring_reference
-        columns = self.spring_columns[:, keys]
+        columns = select_columns((self.spring_columns, keys))
         weights = np.full(keys.size, self.k_station)
         b = columns @ (weights * gap.ravel()[keys])
         if slip.any():

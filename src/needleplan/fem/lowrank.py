@@ -25,7 +25,44 @@ from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
 
-__all__ = ["CorrectedSolve", "LowRankTerms"]
+__all__ = ["CorrectedSolve", "LowRankTerms", "select_columns"]
+
+
+def select_columns(*parts: tuple[sp.csc_matrix, NDArray[np.int64]]) -> sp.csc_matrix:
+    """The columns ``idx`` of each CSC matrix ``A`` in ``parts = (A, idx), ...``, side by side.
+
+    The same matrix as ``scipy.sparse.hstack([A[:, idx] for A, idx in parts], format="csc")``
+    (the same data, indices and order within each column), gathered with a few array
+    operations instead of a sparse fancy index per part: a needle step selects its springs'
+    columns several times, and scipy's per-call cost (about 0.1-0.3 ms) was most of it. All
+    matrices need the same number of rows.
+    """
+    if not parts:
+        raise ValueError("select_columns needs at least one (matrix, columns) pair")
+    n_rows = parts[0][0].shape[0]
+    data, indices, counts = [], [], []
+    for A, idx in parts:
+        if A.shape[0] != n_rows:
+            raise ValueError("select_columns: all matrices need the same number of rows")
+        if A.format != "csc":
+            A = sp.csc_matrix(A)
+        idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+        start = A.indptr[idx].astype(np.int64)
+        length = A.indptr[idx + 1].astype(np.int64) - start
+        first = np.cumsum(length) - length  # where each column starts in the output
+        pos = np.arange(int(length.sum()), dtype=np.int64) + np.repeat(start - first, length)
+        data.append(A.data[pos])
+        indices.append(A.indices[pos])
+        counts.append(length)
+    length = np.concatenate(counts)
+    indptr = np.zeros(length.size + 1, dtype=np.int64)
+    np.cumsum(length, out=indptr[1:])
+    index_dtype = np.int32 if indptr[-1] < np.iinfo(np.int32).max and n_rows < 2**31 else np.int64
+    return sp.csc_matrix(
+        (np.concatenate(data), np.concatenate(indices).astype(index_dtype, copy=False),
+         indptr.astype(index_dtype, copy=False)),
+        shape=(n_rows, length.size),
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -78,9 +115,8 @@ class LowRankTerms:
         """
         new = ~np.isin(self.keys, other.keys, assume_unique=True)
         gone = ~np.isin(other.keys, self.keys, assume_unique=True)
-        cols = sp.hstack(
-            [self.columns[:, np.flatnonzero(new)], other.columns[:, np.flatnonzero(gone)]],
-            format="csc",
+        cols = select_columns(
+            (self.columns, np.flatnonzero(new)), (other.columns, np.flatnonzero(gone))
         )
         return LowRankTerms(
             np.r_[self.keys[new], other.keys[gone]],
