@@ -304,8 +304,10 @@ class EmbeddedInsertion(RunState):
         weights = np.full(keys.size, self.k_station)
         b = columns @ (weights * gap.ravel()[keys])
         if slip.any():
-            fr = self.law.kinetic_N_per_mm * shares[slip] * self.direction[slip]
-            forces += self.W[np.flatnonzero(slip)].T @ (fr[:, None] * self.v[None, :])
+            # friction (k,) N on the slipping stations, zero on the others (one product with
+            # the whole W^T instead of a row selection)
+            fr = np.where(slip, self.law.kinetic_N_per_mm * shares * self.direction, 0.0)
+            forces += self.W.T @ (fr[:, None] * self.v[None, :])
         if self.punctured and self.cut_weights is not None and self.law.cutting_N > 0:
             forces += self.cut_weights.T @ (self.law.cutting_N * self.v[None, :])
         return np.asarray(b), np.asarray(forces), LowRankTerms(keys, columns, weights)
