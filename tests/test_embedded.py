@@ -17,6 +17,7 @@ from needleplan.fem.mollifier import (
     ball_support_pattern,
     mollified_weights,
     mollified_weights_for_radii,
+    summed_csr,
     unique_rows,
 )
 from needleplan.insertion import InsertionError, InsertionSettings, simulate_insertion
@@ -115,6 +116,24 @@ def test_ball_support_pattern_is_the_weights_pattern_on_the_lattice_and_local_of
     dist = np.linalg.norm(mesh.nodes[B.indices] - centres[rows], axis=1)
     assert dist.max() <= r + h + diameter
     assert np.all(np.diff(B.indptr) > 0)
+
+
+def test_summed_csr_is_scipys_coo_conversion():
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(8)
+    rows = rng.integers(0, 5, size=600)
+    cols = rng.integers(0, 40, size=600)  # many duplicates
+    vals = rng.normal(size=600)
+    got = summed_csr(rows, cols, vals, (7, 40))  # rows 5 and 6 empty
+    want = sp.csr_matrix((vals, (rows, cols)), shape=(7, 40))
+    want.sum_duplicates()
+    np.testing.assert_array_equal(got.indptr, want.indptr)
+    np.testing.assert_array_equal(got.indices, want.indices)
+    np.testing.assert_allclose(got.data, want.data, rtol=1e-14, atol=1e-15)
+    assert got.has_canonical_format and got.shape == (7, 40)
+    empty = summed_csr(np.zeros(0, int), np.zeros(0, int), np.zeros(0), (3, 4))
+    assert empty.nnz == 0 and empty.shape == (3, 4)
 
 
 def test_unique_rows_is_numpys_row_unique():

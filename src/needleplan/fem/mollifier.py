@@ -114,9 +114,37 @@ def mollified_weights_for_radii(
         cols = locator.tets[elem].reshape(-1)
         vals = (bary * weight[:, None]).reshape(-1)
         keep = vals != 0.0
-        out.append(
-            sp.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(c.shape[0], n_nodes))
-        )  # duplicates are summed
+        out.append(summed_csr(rows[keep], cols[keep], vals[keep], (c.shape[0], n_nodes)))
+    return out
+
+
+def summed_csr(
+    rows: NDArray[np.int64], cols: NDArray[np.int64], vals: Array, shape: tuple[int, int]
+) -> sp.csr_matrix:
+    """The CSR matrix (canonical: sorted indices, duplicates summed) of COO triplets.
+
+    What ``scipy.sparse.csr_matrix((vals, (rows, cols)), shape)`` gives, built from one stable
+    sort and a segmented sum (a new station's weights are a few hundred triplets, where scipy's
+    conversion costs about 0.2 ms); duplicates are summed in the order given, so a weight may
+    differ from scipy's in its last bit.
+    """
+    n_rows, n_cols = shape
+    key = np.asarray(rows, dtype=np.int64) * n_cols + np.asarray(cols, dtype=np.int64)
+    order = np.argsort(key, kind="stable")
+    key = key[order]
+    if key.size:
+        start = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+        data = np.add.reduceat(np.asarray(vals, dtype=np.float64)[order], start)
+        key = key[start]
+    else:
+        data = np.zeros(0)
+    indptr = np.zeros(n_rows + 1, dtype=np.int64)
+    np.cumsum(np.bincount(key // n_cols, minlength=n_rows), out=indptr[1:])
+    index_dtype = np.int32 if max(n_cols, key.size) < 2**31 - 1 else np.int64
+    out = sp.csr_matrix(
+        (data, (key % n_cols).astype(index_dtype), indptr.astype(index_dtype)), shape=shape
+    )
+    out.has_canonical_format = True  # sorted, no duplicates
     return out
 
 
