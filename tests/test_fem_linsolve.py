@@ -182,14 +182,15 @@ def test_pardiso_reuses_the_analysis_and_keeps_live_factors_apart(rng):
 @needs_pardiso
 @pytest.mark.parametrize("single", [False, True], ids=["double", "single"])
 def test_pardiso_gives_the_same_bits_on_one_thread_or_two(rng, single):
-    """Reproducibility mode: the factor and the solutions do not depend on the number of MKL
-    threads (without it, two threads give other bits than one, and vary from run to run)."""
+    """Reproducibility mode (from ``threaded_from_dofs`` unknowns): the factor and the
+    solutions do not depend on the number of MKL threads (without it, two threads give other
+    bits than one, and vary from run to run)."""
     A = laplacian_3d(22, shift=0.5)  # 10 648 unknowns, indefinite: 2x2 pivots
     b = rng.standard_normal(A.shape[0])
     x = {}
     for threads in (1, 2, 2):
-        f = PardisoSolver(threads=threads).factorize(A, single=single)
-        x.setdefault(threads, []).append(f(b))
+        solver = PardisoSolver(threads=threads, threaded_from_dofs=5000)
+        x.setdefault(threads, []).append(solver.factorize(A, single=single)(b))
     np.testing.assert_array_equal(x[1][0], x[2][0])
     np.testing.assert_array_equal(x[2][0], x[2][1])
     scale = abs(A).max() * np.abs(x[1][0]).max()

@@ -10,9 +10,10 @@ process; the solver then drives Pardiso's phases itself:
   of negative eigenvalues is reported (``Factor.negative_eigenvalues``). A matrix that is not
   symmetric (checked with random probes) is factored as a general one (type 11) instead;
 - Pardiso's default parameters (``pardisoinit``: METIS nested dissection, 2x2 pivots) with
-  zero-based indices, in conditional numerical reproducibility mode (``iparm(34)``, with the
-  sequential METIS ordering): results do not depend on the number of MKL threads, nor vary
-  from run to run with several (tested);
+  zero-based indices; results are the same from run to run, and from ``threaded_from_dofs``
+  unknowns (where MKL's threads may be used) the same on any number of threads: there Pardiso
+  runs in conditional numerical reproducibility mode (``iparm(34)``, with the sequential METIS
+  ordering), which makes its solves 25-40 % slower and is not needed on one thread (tested);
 - the symbolic analysis is kept per handle and reused (numeric phase only) when the next matrix
   has the same sparsity pattern;
 - a factorization's MKL memory is released as soon as its ``solve`` is dropped (the handle's
@@ -124,6 +125,7 @@ class _Handle:
         self.pt = np.zeros(64, dtype=np.int64)
         self.iparm = np.zeros(64, dtype=np.int32)
         self.key: bytes | None = None  # pattern of the analysis held
+        self.defaults = (3, 0)  # pardisoinit's iparm(2) and iparm(34), read by init()
         self.matrix: sp.csr_matrix | None = None  # arrays Pardiso may read again in solves
         self.factored = False
         self.n = 0
@@ -187,6 +189,7 @@ class _Handle:
             ctypes.byref(ctypes.c_int32(self.mtype)),
             self.iparm.ctypes.data_as(ctypes.POINTER(ctypes.c_int32)),
         )
+        self.defaults = (int(self.iparm[1]), int(self.iparm[33]))  # ordering, reproducibility
         self.iparm[0] = 1  # use the values in iparm (the defaults just set) ...
         self.iparm[34] = 1  # ... with zero-based ia/ja
         self.iparm[27] = 1 if self.single else 0  # precision of the values, factor and solves
@@ -194,15 +197,21 @@ class _Handle:
         # always for symmetric indefinite matrices, which triples the cost of a solve; Newton
         # iterates anyway).
         self.iparm[7] = 0
-        # Conditional numerical reproducibility: the same factor and solutions, to the bit,
-        # whatever the number of MKL threads (one in parallel runs, every core in a single
-        # large one; without it two threads give other bits from run to run). It needs
-        # METIS's sequential nested dissection (pardisoinit's default, 3, is the OpenMP one,
-        # which is not reproducible); on one thread it is the same ordering.
-        self.iparm[1] = 2
-        self.iparm[33] = 1
         self.key = None
         self.factored = False
+
+    def set_reproducible(self, on: bool) -> None:
+        """Reproducibility mode on, or off (pardisoinit's values); before an analysis.
+
+        On, the factor and the solutions are the same to the bit whatever the number of MKL
+        threads; without it two threads give other bits from run to run. It needs METIS's
+        sequential nested dissection (pardisoinit's default, 3, is the OpenMP one, which is
+        not reproducible), and it makes the solves 25-40 % slower (measured on one thread:
+        0.93 -> 1.26 ms at the paper's resolution, 4.65 -> 5.65 ms on the band mesh), so it
+        is used only where threads may be (see ``PardisoSolver``).
+        """
+        self.iparm[1] = 2 if on else self.defaults[0]
+        self.iparm[33] = 1 if on else self.defaults[1]
 
     def release_factor(self) -> None:
         """Free the numeric factor (phase 0), keep the symbolic analysis."""
@@ -270,7 +279,9 @@ class PardisoSolver:
         threads cost more than they save, and spin against the caller's numpy), MKL's global
         setting above (which ``threadpoolctl.threadpool_limits`` lowers in parallel runs).
     threaded_from_dofs : int
-        Size (unknowns) from which MKL's threads are used when ``threads`` is None.
+        Size (unknowns) from which MKL's threads are used when ``threads`` is None, and from
+        which Pardiso runs in reproducibility mode (whatever ``threads``), so that a large
+        system's answer is the same on one thread (parallel runs) or several (a single run).
     mixed_form : bool
         Factor tangents that come with condensed parts (the nodal-volume tet's, see
         :mod:`needleplan.fem.condensed`) in their mixed, one-ring form (symmetric indefinite,
@@ -375,6 +386,15 @@ class PardisoSolver:
             return max(1, int(self.threads))
         return 1 if n < self.threaded_from_dofs else 0
 
+    def _reproducible(self, n: int) -> bool:
+        """Whether an n-unknown system is factored in reproducibility mode.
+
+        Where threads may be used: from ``threaded_from_dofs`` unknowns whatever ``threads``
+        says (so one thread and several give the same bits), and at any size with more than
+        one thread asked for.
+        """
+        return n >= self.threaded_from_dofs or (self.threads is not None and self.threads > 1)
+
     def prepare(self, matrix: sp.spmatrix, single: bool = False) -> tuple[sp.csr_matrix, int]:
         """The matrix as Pardiso reads it (upper triangle for symmetric) and its type.
 
@@ -405,6 +425,7 @@ class PardisoSolver:
         h = self._take(pattern_key(A), mtype)
         h.threads = self._threads(A.shape[0])
         if h.key is None:
+            h.set_reproducible(self._reproducible(A.shape[0]))
             h.call(11, A)
             h.key = pattern_key(A)
             h.n = A.shape[0]
@@ -426,6 +447,7 @@ class PardisoSolver:
             if h.key == key:
                 h.call(22, A)
             else:
+                h.set_reproducible(self._reproducible(n))
                 h.call(12, A)
                 h.key = key
                 self.analyses += 1
