@@ -229,24 +229,41 @@ class EmbeddedInsertion(RunState):
         self.direction = np.concatenate([self.direction, np.ones(len(anchors))])
 
     def _add_spring_columns(self, W_new: sp.csr_matrix, Wn_new: sp.csr_matrix) -> None:
-        """Append the spring columns and reference values of stations with weights (k, n)."""
+        """Append the spring columns and reference values of stations with weights (k, n).
+
+        Column ``3 j + q`` holds ``w_j (x) e_q`` (the axial vector for q = 0, the normal basis
+        for 1, 2) with its rows in ascending order; the columns are appended to the CSC arrays
+        directly (no COO conversion, no ``hstack``).
+        """
         k = W_new.shape[0]
-        first = self.spring_columns.shape[1]
         rows, cols, vals = [], [], []
         for q, (weights, vector) in enumerate(
             ((W_new, self.v), (Wn_new, self.normal_basis[:, 0]), (Wn_new, self.normal_basis[:, 1]))
         ):
-            coo = weights.tocoo()
-            value = coo.data[:, None] * vector[None, :]  # (nnz, 3): w_a times the vector
+            w = sp.csr_matrix(weights)
+            if not w.has_canonical_format:  # ascending nodes in each station's row
+                w = w.copy()
+                w.sum_duplicates()
+            station = np.repeat(np.arange(k), np.diff(w.indptr))
+            value = w.data[:, None] * vector[None, :]  # (nnz, 3): w_a times the vector
             keep = value != 0.0
-            rows.append((3 * coo.col[:, None] + np.arange(3))[keep])
-            cols.append(np.broadcast_to((first + 3 * coo.row + q)[:, None], keep.shape)[keep])
+            rows.append((3 * w.indices[:, None].astype(np.int64) + np.arange(3))[keep])
+            cols.append(np.broadcast_to((3 * station + q)[:, None], keep.shape)[keep])
             vals.append(value[keep])
-        block = sp.csc_matrix(
-            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols) - first)),
-            shape=(3 * self.n, 3 * k),
+        col = np.concatenate(cols)
+        order = np.argsort(col, kind="stable")  # by column, each column's rows ascending
+        old = self.spring_columns
+        counts = np.bincount(col, minlength=3 * k)
+        indptr = np.concatenate([old.indptr, old.nnz + np.cumsum(counts)])
+        indices = np.concatenate([old.indices, np.concatenate(rows)[order]])
+        self.spring_columns = sp.csc_matrix(
+            (
+                np.concatenate([old.data, np.concatenate(vals)[order]]),
+                indices.astype(old.indices.dtype),
+                indptr.astype(old.indptr.dtype),
+            ),
+            shape=(3 * self.n, old.shape[1] + 3 * k),
         )
-        self.spring_columns = sp.hstack([self.spring_columns, block], format="csc")
         reference = np.column_stack(
             [(W_new @ self.X) @ self.v, (Wn_new @ self.X) @ self.normal_basis]
         )
