@@ -452,3 +452,49 @@ def test_a_free_block_factor_computes_the_inertia_only_when_asked():
     assert not calls
     assert f.negative_eigenvalues == 0 and calls == [1]
     assert linsolve._FreeBlockFactor(lambda b: b, 5, np.arange(3)).negative_eigenvalues is None
+
+
+def test_superlu_flop_counts_match_closed_forms():
+    """``lu_costs`` on factors whose fill is known: a tridiagonal matrix (no fill: one entry
+    below and one right of each pivot, 3 flops per pivot) and an arrow pointing up-left
+    (its dense first row and column fill the whole matrix: pivot k of n has m = n-1-k
+    entries each way, m + 2 m^2 flops)."""
+    import scipy.sparse.linalg as spla
+
+    n = 12
+    tri = sp.diags([-np.ones(n - 1), 4.0 * np.ones(n), -np.ones(n - 1)], [-1, 0, 1], format="csc")
+    lu = spla.splu(tri, permc_spec="NATURAL", diag_pivot_thresh=0.0)
+    flops, solve = linsolve.lu_costs(lu)
+    assert flops == 3.0 * (n - 1)
+    assert solve == 2.0 * (3 * n - 2)  # L and U: 2n - 1 entries each, the unit diagonal once
+    arrow = sp.lil_matrix((n, n))
+    arrow.setdiag(float(n))
+    arrow[0, :] = 1.0
+    arrow[:, 0] = 1.0
+    arrow[0, 0] = float(n)
+    lu = spla.splu(sp.csc_matrix(arrow), permc_spec="NATURAL", diag_pivot_thresh=0.0)
+    flops, solve = linsolve.lu_costs(lu)
+    m = np.arange(n, dtype=float)
+    assert flops == float((m + 2 * m**2).sum())
+    assert solve == 2.0 * n * n  # dense L and U: n (n + 1) / 2 entries each, minus n
+    # the factor the scipy solver returns reports the same counts, lazily
+    f = ScipySolver(ordering="rcm").factorize(tri)
+    assert f.costs == (3.0 * (n - 1), 2.0 * (3 * n - 2))
+
+
+@needs_pardiso
+def test_pardiso_reports_the_costs_of_a_dense_factor(rng):
+    """A dense SPD matrix cannot fill in: the factorization takes about n^3 / 3 flops
+    (Cholesky's count; Pardiso reports whole Mflops), and a solve reads L forward and
+    backward, 4 flops per stored entry: at least L's n (n + 1) / 2 entries, at most n^2
+    (Pardiso stores its supernodes with some padding)."""
+    n = 400
+    B = rng.standard_normal((n, n))
+    A = sp.csr_matrix(B @ B.T + n * np.eye(n))
+    for single in (False, True):
+        flops, solve = PardisoSolver(threads=1).factorize(A, single=single).costs
+        assert 0.8 <= flops / (n**3 / 3.0) <= 1.5
+        assert 4.0 * n * (n + 1) / 2 <= solve <= 4.0 * n * n
+    # below a Mflop the count is 0: no costs, and the Newton solver keeps its old rule
+    small = sp.csr_matrix(np.eye(20) * 2.0)
+    assert PardisoSolver(threads=1).factorize(small).costs is None

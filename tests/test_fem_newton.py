@@ -431,3 +431,78 @@ def test_a_guess_starts_newton_and_a_bad_one_falls_back_to_the_start_state():
     assert bad.increments >= 1 and bad.iterations >= plain.iterations
     with pytest.raises(ValueError, match="u_guess"):
         solve_equilibrium(asm, cons, options=opt, u_guess=np.zeros((3, 3)))
+
+
+def test_renewal_rule_picks_the_least_average_cost():
+    """``renewal_due`` against brute force: for solves whose iterations grow as the kept
+    factor ages (n_j = a + b j), the first k at which the rule renews is where the average
+    cost per solve of the factor, (F + n_1 + ... + n_k) / k, is least (to the one solve by
+    which estimating the next solve by the last one lags); never after one solve, never
+    when the solves do not get dearer."""
+    from needleplan.fem.newton import renewal_due
+
+    for a, b, F in [(3, 1, 20), (3, 0.5, 20), (2, 2, 7.6), (5, 0.25, 60), (3, 1, 0.5)]:
+        counts = [a + b * j for j in range(200)]
+        average = [(F + sum(counts[:k])) / k for k in range(1, 200)]
+        best = 1 + int(np.argmin(average))  # the k of least average cost
+        first = next(k for k in range(1, 200) if renewal_due(counts[:k], F))
+        assert best <= first <= best + 1
+    assert not renewal_due([50], 1.0)
+    assert not any(renewal_due([4] * k, 1.0) for k in range(1, 100))
+
+
+def _aging_sequence(options, solves=8, growth=1.5):
+    """Solves of a sheared neo-Hookean block whose shear grows by steps, the kept factor
+    carried along (it ages: the tangent stiffens away from it); each state also by direct
+    Newton. Returns the worst state difference (relative to the largest displacement), the
+    total iterations and factorizations, and the last kept factorization."""
+    mesh, nodes, vals = sheared_block(shape=(3, 3, 6), shear=1.0)
+    asm = Assembler(mesh.nodes, mesh.tets, NeoHookean(lam=LAM, mu=MU))
+    direct = NewtonOptions(rtol=1e-10)
+    u_k = u_d = fact = None
+    its = facts = 0
+    worst = 0.0
+    for k in range(solves):
+        cons = NodalConstraints.fixed(nodes, (1.0 + growth * k) * vals)
+        rk = solve_equilibrium(asm, cons, options=options, u_start=u_k, factorization=fact)
+        rd = solve_equilibrium(asm, cons, options=direct, u_start=u_d)
+        its += rk.iterations
+        facts += rk.factorizations
+        fact, u_k, u_d = rk.take_factorization(), rk.displacement, rd.displacement
+        scale = float(np.abs(rd.displacement).max())
+        worst = max(worst, float(np.abs(rk.displacement - rd.displacement).max()) / scale)
+    return worst, its, facts, fact
+
+
+def test_cost_based_renewal_of_the_kept_factor():
+    """Modified Newton with the renewal rule: the same states as direct Newton to solver
+    tolerance; a cheap factorization (a high flop ratio) renews the aging factor (more
+    factorizations, fewer iterations than keeping it); a dear one keeps it as without the
+    rule; and the last kept factor was never kept past the solve where the rule said renew.
+    (SuperLU counts its flops; its own ratio is 0, so the option is set here.)"""
+    from needleplan.fem.newton import renewal_due
+
+    base = dict(
+        rtol=1e-10,
+        reuse_factorization=True,
+        reuse_max_ratio=0.9,  # the insertion's: kept while any iteration gains 10 %
+        anderson_depth=5,
+        linear_solver="scipy",
+    )
+    runs = {
+        r: _aging_sequence(NewtonOptions(refactor_flop_ratio=r, **base), solves=10, growth=0.5)
+        for r in (0, 1e-3, 50)
+    }
+    for worst, *_ in runs.values():
+        assert worst <= 1e-6
+    (_, its0, f0, _), (_, its_dear, f_dear, _), (_, its_cheap, f_cheap, fact) = (
+        runs[0], runs[1e-3], runs[50]
+    )
+    assert (its_dear, f_dear) == (its0, f0)  # a factorization this dear is never worth it
+    assert f_cheap > f0 and its_cheap < its0
+    cost = fact.cost_in_iterations(50)
+    assert cost is not None and cost > 0
+    assert not any(renewal_due(fact.served[:k], cost) for k in range(1, len(fact.served)))
+    assert NewtonOptions(refactor_flop_ratio=None).refactor_flop_ratio is None
+    with pytest.raises(ValueError, match="refactor_flop_ratio"):
+        NewtonOptions(refactor_flop_ratio=-1.0)

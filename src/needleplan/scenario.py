@@ -390,6 +390,12 @@ class SimulationConfig(_Model):
     # needle springs (embedded needle: stations born, stuck or released) instead of letting it
     # go stale (0: off)
     newton_low_rank_terms: Annotated[int, Field(ge=0, le=1000)] = 64
+    # modified Newton: renew an aging kept factor when a fresh one is cheaper on average,
+    # costing a factorization as its flops over this many times a solve's (0: off; unset:
+    # the linear solver's own figure, 8 for Pardiso, 0 for scipy's SuperLU)
+    newton_refactor_flop_ratio: (
+        Annotated[float, Field(ge=0, le=1e4, allow_inf_nan=False)] | None
+    ) = None
     max_state_iterations: Annotated[int, Field(ge=1, le=200)] = 12
     pickup_radius_elements: PositiveFloat = 0.75
     friction_length_cap_elements: PositiveFloat = 1.0
@@ -457,6 +463,7 @@ class SimulationConfig(_Model):
                 anderson_depth=self.newton_anderson_depth,
                 modified_single_precision=self.modified_newton_single_precision,
                 max_low_rank_terms=self.newton_low_rank_terms,
+                refactor_flop_ratio=self.newton_refactor_flop_ratio,
                 krylov_iterations=self.krylov_iterations,
                 krylov_min_dofs=self.krylov_min_dofs,
                 krylov_forcing_max=self.krylov_forcing_max,

@@ -69,6 +69,12 @@ class Factor:
     single : bool
         Factored in single precision: solves are accurate to about 1e-5 relative (a
         preconditioner), not to round-off.
+    costs : (float, float) or None
+        ``(factorization flops, flops of one solve)``: the floating-point operations the
+        factorization took and those of one back-substitution (two per stored entry of the
+        triangular factors), where the solver tells or they can be counted; None otherwise.
+        The Newton solver weighs a kept factor against a fresh one with them
+        (``NewtonOptions.refactor_flop_ratio``).
     """
 
     def __init__(
@@ -77,11 +83,13 @@ class Factor:
         n: int,
         negative_eigenvalues: int | None | Callable[[], int | None] = None,
         single: bool = False,
+        costs: tuple[float, float] | None | Callable[[], tuple[float, float] | None] = None,
     ) -> None:
         self._solve = solve
         self.n = n
         self._neg = negative_eigenvalues
         self.single = bool(single)
+        self._costs = costs
 
     def __call__(self, b: Array) -> Array:
         """Solve ``A x = b`` for b (n,) or (n, k)."""
@@ -96,6 +104,13 @@ class Factor:
         if callable(self._neg):
             self._neg = self._neg()
         return self._neg
+
+    @property
+    def costs(self) -> tuple[float, float] | None:
+        """``(factorization flops, flops of one solve)``, or None if unknown."""
+        if callable(self._costs):
+            self._costs = self._costs()
+        return self._costs
 
 
 def pattern_key(matrix: sp.csr_matrix | sp.csc_matrix) -> bytes:
@@ -153,6 +168,11 @@ class ScipySolver:
     pattern_reuse = True
     #: it factors in single precision on request (``factorize(matrix, single=True)``)
     single_precision = True
+    #: no cost-based renewal of kept factors (:func:`refactor_flop_ratio`): measured on the
+    #: band mesh (set 5, plain install), 3 gave 473 -> 466 iterations for the same 10
+    #: factorizations (within noise) and 8 renewed too early (425 iterations, 11
+    #: factorizations, 4 % slower): SuperLU's factorization is slow per flop
+    refactor_flop_ratio = 0.0
 
     def __init__(
         self, ordering: str = "auto", cache_patterns: int = 64, mixed_form: bool | None = None
@@ -280,7 +300,23 @@ class ScipySolver:
                 return None
             return int(np.count_nonzero(lu_.U.diagonal() < 0))
 
-        return Factor(solve, n, inertia, single=single)
+        return Factor(solve, n, inertia, single=single, costs=lambda: lu_costs(lu_))
+
+
+def lu_costs(lu: Any) -> tuple[float, float]:
+    """``(factorization flops, solve flops)`` of a SuperLU factorization ``P_r A P_c = L U``.
+
+    Eliminating pivot k takes one division per entry below it in L and a multiply-add per
+    pair of entries of L's column k (below the diagonal) and U's row k (right of it):
+    ``sum_k l_k + 2 l_k u_k``; a solve takes two flops per stored entry of L and U. (Reads
+    the factors' patterns: a copy of L and U, about 1 % of the factorization.)
+    """
+    L, U = lu.L, lu.U
+    n = L.shape[0]
+    below = np.diff(L.indptr).astype(np.float64) - 1.0  # L stores its unit diagonal
+    right = np.bincount(U.indices, minlength=n).astype(np.float64) - 1.0
+    flops = float(below.sum() + 2.0 * np.dot(below, right))
+    return flops, 2.0 * float(L.nnz + U.nnz - n)
 
 
 class FunctionSolver:
@@ -348,6 +384,11 @@ class AutoSolver:
     def prefers_mixed_form(self) -> bool:
         """Whether the chosen solver factors condensed tangents in their mixed form."""
         return prefers_mixed_form(self.chosen())
+
+    @property
+    def refactor_flop_ratio(self) -> float:
+        """The chosen solver's :func:`refactor_flop_ratio`."""
+        return refactor_flop_ratio(self.chosen())
 
 
 _REGISTRY: dict[str, LinearSolver] = {}
@@ -568,6 +609,7 @@ class _FreeBlockFactor(Factor):
             free.size,
             (lambda: inner.negative_eigenvalues) if isinstance(inner, Factor) else None,
             single=bool(getattr(inner, "single", False)),
+            costs=(lambda: inner.costs) if isinstance(inner, Factor) else None,
         )
 
 
@@ -579,6 +621,17 @@ def supports_single_precision(solver: str | LinearSolver) -> bool:
 def reuses_patterns(solver: str | LinearSolver) -> bool:
     """Whether ``solver`` keeps an analysis per sparsity pattern (``pattern_reuse`` says)."""
     return bool(getattr(get_linear_solver(solver), "pattern_reuse", False))
+
+
+def refactor_flop_ratio(solver: str | LinearSolver) -> float:
+    """How many times a solve's flop a factorization's is worth to ``solver`` (0: unknown).
+
+    Solvers say so by a ``refactor_flop_ratio`` attribute, measured for their factors:
+    the Newton solver renews an aging kept factor when its factorization flops over this
+    many solves' flops cost less than the iterations it saves
+    (``NewtonOptions.refactor_flop_ratio``); 0 keeps the kept factor's old rule.
+    """
+    return float(getattr(get_linear_solver(solver), "refactor_flop_ratio", 0.0))
 
 
 def prefers_mixed_form(solver: str | LinearSolver) -> bool:
@@ -681,6 +734,7 @@ class _SchurFactor(Factor):
             f,
             inertia if isinstance(inner, Factor) else None,
             single=bool(getattr(inner, "single", False)),
+            costs=(lambda: inner.costs) if isinstance(inner, Factor) else None,
         )
 
 

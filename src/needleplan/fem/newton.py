@@ -37,6 +37,7 @@ from needleplan.fem.linsolve import (
     PatternMemory,
     factorize_free,
     prefers_mixed_form,
+    refactor_flop_ratio,
 )
 from needleplan.fem.lowrank import CorrectedSolve, LowRankTerms
 
@@ -109,6 +110,16 @@ class NewtonOptions:
         (Woodbury, :class:`~needleplan.fem.lowrank.CorrectedSolve`: one solve per new term),
         as long as at most this many changed (0: off). Springs added or released between
         steps then no longer make the kept factor slow; the material's tangent still ages.
+    refactor_flop_ratio : with ``reuse_factorization`` and without GMRES, also renew an aging
+        kept factor before a solve when a fresh one is cheaper on average (0: off, only the
+        ``reuse_max_ratio`` rule; None: the linear solver's ``refactor_flop_ratio`` attribute,
+        0 without one). The factor's cost in iterations is its factorization flops over this
+        many times the flops of one of its solves (the solver's
+        :attr:`~needleplan.fem.linsolve.Factor.costs`; factors without them are kept as
+        before): a factorization's flop runs several times faster than a solve's (blocked
+        against memory-bound), and an iteration also evaluates the forces. The rule is that
+        of least average cost per solve (:func:`renewal_due`). Deterministic: the counts of
+        flops and iterations decide, not timings.
     """
 
     rtol: float = 1e-10
@@ -128,10 +139,13 @@ class NewtonOptions:
     anderson_depth: int = 0
     modified_single_precision: bool = False
     max_low_rank_terms: int = 0
+    refactor_flop_ratio: float | None = 0.0
 
     def __post_init__(self) -> None:
         if not (self.rtol > 0 and self.dtol > 0 and self.atol >= 0):
             raise ValueError("tolerances must be positive")
+        if self.refactor_flop_ratio is not None and not self.refactor_flop_ratio >= 0:
+            raise ValueError("refactor_flop_ratio must be >= 0 (or None: the solver's)")
         if self.max_iterations < 1 or self.max_cutbacks < 0 or self.line_search_steps < 0:
             raise ValueError("iteration limits must be non-negative (max_iterations >= 1)")
         if not 1e-8 <= self.krylov_forcing_max < 1:
@@ -160,11 +174,39 @@ class Factorization:
     terms: LowRankTerms | None = None
     #: K0^-1 c of the terms corrections have needed so far, by key (shared by them)
     solved_terms: dict[int, Array] = field(default_factory=dict)
+    #: the Newton iterations of every solve this factor served, in order
+    served: list[int] = field(default_factory=list)
 
     @property
     def single(self) -> bool:
         """Factored in single precision: a preconditioner, not a direct solver."""
         return bool(getattr(self.solve, "single", False))
+
+    def cost_in_iterations(self, flop_ratio: float) -> float | None:
+        """A fresh factorization's cost in iterations on this factor, or None if unknown.
+
+        ``factorization flops / (flop_ratio x solve flops)`` from the solver's counts
+        (:attr:`~needleplan.fem.linsolve.Factor.costs`).
+        """
+        costs = getattr(self.solve, "costs", None)
+        if costs is None or not flop_ratio > 0 or not costs[1] > 0:
+            return None
+        return float(costs[0]) / (flop_ratio * float(costs[1]))
+
+
+def renewal_due(served: list[int], cost: float) -> bool:
+    """Whether to replace a kept factor by a fresh one before the next solve.
+
+    ``served``: the iterations of the solves the factor served so far (n_1 ... n_k);
+    ``cost``: a fresh factorization's cost in iterations (F). A factor serves solves that take
+    more iterations as it ages, so the average cost per solve of a factor that serves k solves,
+    ``(F + n_1 + ... + n_k) / k``, is least where the next solve would cost more than that
+    average (the rule of least average cost of a renewal process). With the next solve
+    estimated by the last one: renew when ``k n_k > F + n_1 + ... + n_k``. Never after one
+    solve.
+    """
+    k = len(served)
+    return k >= 2 and k * served[-1] > cost + sum(served)
 
 
 @dataclass
@@ -244,6 +286,14 @@ class _Increment:
         if self.fact is not None and not self.krylov and self.fact.single:
             if not self.modified_single:  # a preconditioner cannot serve as a direct solver
                 self.fact = None
+        flop_ratio = options.refactor_flop_ratio
+        if flop_ratio is None:
+            flop_ratio = refactor_flop_ratio(options.linear_solver)
+        if self.fact is not None and self.modified and flop_ratio > 0:
+            cost = self.fact.cost_in_iterations(flop_ratio)
+            if cost is not None and renewal_due(self.fact.served, cost):
+                self.fact = None  # aged past its worth: the first iteration refactors
+        self.fact_iterations = 0  # iterations on the kept factor in this solve
         # the linear solver factors condensed tangents in their mixed form: ask the assembler
         # for tangents with the coupling unsummed (needleplan.fem.condensed)
         self.mixed = prefers_mixed_form(options.linear_solver)
@@ -345,6 +395,7 @@ class _Increment:
             )
         self.fact = Factorization(self.key, solve, K_fp, getattr(self.asm, "low_rank_terms", None))
         self.factorizations += 1
+        self.fact_iterations = 0
         return K
 
     def local(self, vec: Array) -> Array:
@@ -363,6 +414,7 @@ class _Increment:
         opt = self.opt
         nonlinear = self.asm.material.nonlinear
         u = u.copy()
+        self.fact_iterations = 0
         if self.mixing is not None:
             # New targets and loads shift the map by a constant, so its differences would
             # still hold; but they sampled the tangent at other states, and carried across
@@ -396,6 +448,8 @@ class _Increment:
                 )
                 small_step = d_next <= opt.dtol * float(np.linalg.norm(u)) + 1e-9 * self.size
                 if not nonlinear or small_step or rnorm <= 10 * self.roundoff:
+                    if self.fact is not None:
+                        self.fact.served.append(self.fact_iterations)
                     return u, cache
             if not np.isfinite(rnorm) or (r0 is not None and rnorm > 1e10 * max(r0, ref)):
                 raise ConvergenceError(
@@ -452,6 +506,7 @@ class _Increment:
             d_loc[self.pd] = gap
             d = self.glob(d_loc)
             self.iterations += 1
+            self.fact_iterations += 1
             if not float(np.abs(d).max(initial=0.0)) <= 1e3 * self.size:
                 raise ConvergenceError(
                     f"Newton diverged: an increment of {np.abs(d).max():.3e} mm is far larger "

@@ -197,6 +197,7 @@ class _Handle:
         # always for symmetric indefinite matrices, which triples the cost of a solve; Newton
         # iterates anyway).
         self.iparm[7] = 0
+        self.iparm[18] = -1  # report the factorization's flops (after the analysis)
         self.key = None
         self.factored = False
 
@@ -294,6 +295,13 @@ class PardisoSolver:
     pattern_reuse = True
     #: it factors in single precision on request (``factorize(matrix, single=True)``)
     single_precision = True
+    #: a factorization's flop is worth this many solve flops (``linsolve.refactor_flop_ratio``):
+    #: the band mesh's single-precision factor takes 2129 Mflop in about 0.16 s and its solve
+    #: 13.6 Mflop in about 5 ms (5x the rate), and an iteration also evaluates the forces; set
+    #: 5 on the band mesh, alternating in one process: 4 -> 0.89x, 8 -> 0.85-0.94x, 16 ->
+    #: 0.98x of the time without the rule (473 -> 403 iterations for 10 -> 12 factorizations
+    #: at 8); at the paper's resolution 0.95-0.97x at 4, 8 and 16
+    refactor_flop_ratio = 8.0
 
     def __init__(
         self,
@@ -460,7 +468,11 @@ class PardisoSolver:
         self.factorizations += 1
         neg = int(h.iparm[22]) if mtype == -2 else None
         solve = _HandleSolve(h)
-        factor = Factor(solve, n, neg, single=single)
+        # iparm(19): Mflops of the factorization (from the analysis); iparm(18): entries of
+        # the factors (L's for a symmetric matrix, solved forward and backward: 4 flops each)
+        per_entry = 4.0 if mtype == -2 else 2.0
+        costs = (float(h.iparm[18]) * 1e6, per_entry * float(h.iparm[17]))
+        factor = Factor(solve, n, neg, single=single, costs=costs if costs[0] > 0 else None)
         weakref.finalize(factor, self._give_back, h)
         if h.iparm[13] > 0:
             # Pivots were perturbed (by 1e-8 of the norm): fine on an indefinite matrix, but on
