@@ -498,3 +498,33 @@ def test_pardiso_reports_the_costs_of_a_dense_factor(rng):
     # below a Mflop the count is 0: no costs, and the Newton solver keeps its old rule
     small = sp.csr_matrix(np.eye(20) * 2.0)
     assert PardisoSolver(threads=1).factorize(small).costs is None
+
+
+@needs_pardiso
+def test_pardiso_single_precision_takes_1x1_pivots_and_falls_back_to_2x2(rng):
+    """Symmetric single-precision factors use diagonal (1x1) pivots: an SPD Laplacian solves
+    to float32 accuracy with them. Swap blocks ``[[0, 1], [1, 0]]`` have no usable diagonal
+    pivot: the factorization is redone with Bunch-Kaufman's 2x2 pivots and solves them, with
+    the right inertia (one negative eigenvalue per block). The fallback is per factorization:
+    an SPD matrix of the same pattern on the same (reused) handle takes 1x1 pivots again."""
+    s = PardisoSolver(threads=1, keep_idle=2)
+    A = laplacian_3d(6)
+    b = rng.standard_normal(A.shape[0])
+    f = s.factorize(A, single=True)
+    assert f._solve.h.iparm[20] == 0 and f.negative_eigenvalues == 0
+    assert np.linalg.norm(A @ f(b) - b) <= 1e-5 * np.linalg.norm(b)
+    m = 150
+    swap = sp.block_diag([sp.csr_matrix([[0.0, 1.0], [1.0, 0.0]])] * m, format="csr")
+    swap = (swap + 0.0 * sp.eye(2 * m)).tocsr()  # diagonal stored (as zeros)
+    b = rng.standard_normal(2 * m)
+    f = s.factorize(swap, single=True)
+    assert f._solve.h.iparm[20] == 1
+    assert f.negative_eigenvalues == m
+    assert np.linalg.norm(swap @ f(b) - b) <= 1e-5 * np.linalg.norm(b)
+    handle = f._solve.h
+    del f
+    gc.collect()
+    spd = swap + sp.diags(np.full(2 * m, 2.0))  # [[2, 1], [1, 2]] blocks: the same pattern
+    f = s.factorize(spd.tocsr(), single=True)
+    assert f._solve.h is handle and f._solve.h.iparm[20] == 0 and f.negative_eigenvalues == 0
+    assert np.linalg.norm(spd @ f(b) - b) <= 1e-5 * np.linalg.norm(b)

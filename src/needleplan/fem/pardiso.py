@@ -21,7 +21,11 @@ process; the solver then drives Pardiso's phases itself:
   reuse);
 - on request (``factorize(matrix, single=True)``) the factorization and the solves run in
   single precision (``iparm(28) = 1``): about 1.5x faster for a factor accurate to about 1e-5,
-  the preconditioner of Newton-Krylov (:mod:`needleplan.fem.newton`).
+  the preconditioner of Newton-Krylov (:mod:`needleplan.fem.newton`). A symmetric
+  single-precision factor uses 1x1 diagonal pivots (``iparm(21) = 0``), which the tangents
+  (positive definite, or quasi-definite in their mixed form) need: its solves are 5-15 % faster
+  than with 2x2 pivots; where a pivot had to be perturbed, the matrix is factored again with
+  Bunch-Kaufman's 2x2 pivots, as in double precision.
 """
 
 from __future__ import annotations
@@ -198,6 +202,8 @@ class _Handle:
         # iterates anyway).
         self.iparm[7] = 0
         self.iparm[18] = -1  # report the factorization's flops (after the analysis)
+        if self.single and self.mtype == -2:
+            self.iparm[20] = 0  # 1x1 diagonal pivots (see the module docstring)
         self.key = None
         self.factored = False
 
@@ -451,6 +457,8 @@ class PardisoSolver:
         key = pattern_key(A)
         h = self._take(key, mtype, single)
         h.threads = self._threads(n)
+        if h.single and mtype == -2:
+            h.iparm[20] = 0  # every factorization tries 1x1 pivots first (its own history only)
         try:
             if h.key == key:
                 h.call(22, A)
@@ -459,6 +467,10 @@ class PardisoSolver:
                 h.call(12, A)
                 h.key = key
                 self.analyses += 1
+            if h.iparm[13] > 0 and mtype == -2 and h.iparm[20] == 0:
+                # a diagonal pivot was too small: again with 2x2 pivots (Bunch-Kaufman)
+                h.iparm[20] = 1
+                h.call(22, A)
         except BaseException:
             h.free()
             raise
