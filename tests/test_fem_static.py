@@ -2,10 +2,12 @@
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 import needleplan as npl
 from conftest import box_mesh
 from needleplan.fem import Assembler, NeoHookean, NodalConstraints
+from needleplan.fem.constraints import _blocky_places
 
 LAM, MU = 0.98, 0.0201  # prostate, MPa
 L = 10.0  # mm
@@ -267,3 +269,42 @@ def test_block_pattern_from_the_node_graph_is_the_dof_pattern():
     for i in (0, 2, 3):  # slots, indices, indptr
         np.testing.assert_array_equal(got[i], expected[i])
         assert got[i].dtype == expected[i].dtype
+
+
+def _frames(rng, k):
+    """k random orthonormal frames (rows: local axes)."""
+    q = np.linalg.qr(rng.standard_normal((k, 3, 3)))[0]
+    return q.swapaxes(1, 2)
+
+
+def test_local_components_of_vectors_and_matrices_match_the_transformation():
+    """``to_local``, ``to_global`` and ``local_matrix`` against ``T`` built explicitly: on an
+    assembled tangent (node-blocky pattern: the in-place path) with a few turned nodes among
+    identity-framed ones, and on a matrix whose pattern is not blocky (the product path);
+    ``to_global`` inverts ``to_local``."""
+    rng = np.random.default_rng(3)
+    mesh = box_mesh((2, 2, 3), (10.0, 10.0, 15.0))
+    asm = Assembler(mesh.nodes, mesh.tets, NeoHookean(lam=0.98, mu=0.0201))
+    u = 0.2 * rng.standard_normal((mesh.n_nodes, 3))
+    _, K = asm.force_and_tangent(u)
+    n = mesh.n_nodes
+    nodes = np.array([0, 5, 7, n - 1])
+    frames = np.concatenate([np.eye(3)[None], _frames(rng, 3)])  # node 0 keeps the axes
+    c = NodalConstraints(nodes, frames, np.ones((4, 3), bool), np.zeros((4, 3)))
+    T = c.transformation(n).toarray()
+    v = rng.standard_normal(3 * n)
+    np.testing.assert_allclose(c.to_local(v), T.T @ v, atol=1e-13)
+    np.testing.assert_allclose(c.to_global(c.to_local(v)), v, atol=1e-13)
+    dense = T.T @ K.toarray() @ T
+    fast = c.local_matrix(K)
+    np.testing.assert_allclose(fast.toarray(), dense, atol=1e-12 * np.abs(dense).max())
+    assert _blocky_places(K, nodes[1:]) is not None  # the in-place path
+    assert fast.nnz == K.nnz  # with K's pattern
+    np.testing.assert_array_equal(K.toarray(), asm.force_and_tangent(u)[1].toarray())  # K kept
+    # a pattern that is not node-blocky (one extra entry) goes through T
+    odd = sp.csr_matrix(K + sp.csr_matrix(([1.0], ([3 * 5 + 1], [3 * 7])), shape=K.shape))
+    assert _blocky_places(odd, nodes[1:]) is None
+    np.testing.assert_allclose(
+        c.local_matrix(odd).toarray(), T.T @ odd.toarray() @ T, atol=1e-12 * np.abs(dense).max()
+    )
+    assert not NodalConstraints.fixed([1, 2]).rotated and c.rotated

@@ -61,6 +61,9 @@ class NodalConstraints:
         ):
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
+        # the nodes whose frame is not the global axes (the others need no rotation)
+        turned = ~np.all(np.abs(frames - np.eye(3)) <= 1e-12, axis=(1, 2)) if k else nodes > 0
+        object.__setattr__(self, "_turned", (nodes[turned], frames[turned]))
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -104,8 +107,8 @@ class NodalConstraints:
 
     @property
     def rotated(self) -> bool:
-        """True if any frame differs from the global axes."""
-        return bool(self.nodes.size) and not np.allclose(self.frames, np.eye(3))
+        """True if any frame differs from the global axes (by more than 1e-12)."""
+        return bool(self._turned[0].size)
 
     # ------------------------------------------------------------------ algebra
     def transformation(self, n_nodes: int) -> sp.csr_matrix | None:
@@ -127,15 +130,89 @@ class NodalConstraints:
 
     def to_local(self, vec: Array) -> Array:
         """Node-major vector (3n,) in global components -> the same in local components."""
+        nodes, frames = self._turned
         out = vec.reshape(-1, 3).copy()
-        out[self.nodes] = np.einsum("kij,kj->ki", self.frames, out[self.nodes])
+        if nodes.size:
+            out[nodes] = (frames @ out[nodes][:, :, None])[:, :, 0]
         return out.reshape(-1)
 
     def to_global(self, vec: Array) -> Array:
         """Node-major vector (3n,) in local components -> global components."""
+        nodes, frames = self._turned
         out = vec.reshape(-1, 3).copy()
-        out[self.nodes] = np.einsum("kji,kj->ki", self.frames, out[self.nodes])
+        if nodes.size:
+            out[nodes] = (frames.swapaxes(1, 2) @ out[nodes][:, :, None])[:, :, 0]
         return out.reshape(-1)
+
+    def local_matrix(self, K: sp.spmatrix) -> sp.csr_matrix:
+        """``T^T K T`` (3n, 3n): a matrix on global components in the local ones.
+
+        Only the rows and columns of the turned nodes change: block (a, b) becomes
+        ``R_a K_ab R_b^T``. When K's pattern is node-blocky there (every stored entry's 3 x 3
+        node block stored whole, indices sorted: an assembled tangent), the rows and columns
+        are recombined on K's data, with K's pattern; otherwise through ``T`` (two sparse
+        products). K is not modified.
+        """
+        nodes, frames = self._turned
+        A = sp.csr_matrix(K, dtype=np.float64, copy=True)
+        if not nodes.size:
+            return A
+        n = A.shape[0] // 3
+        places = _blocky_places(A, nodes) if 8 * nodes.size <= n else None
+        if places is None:
+            T = self.transformation(n)
+            assert T is not None
+            return sp.csr_matrix(T.T @ A @ T)
+        rows, first, which = places
+        data = A.data
+        for p, R in zip(rows, frames, strict=True):  # (3, len) positions of a turned node's rows
+            data[p] = R @ data[p]
+        if first.size:  # the entries of a turned node's 3 columns, consecutive in each row
+            pos = first[:, None] + np.arange(3)
+            data[pos] = (frames[which] @ data[pos][:, :, None])[:, :, 0]
+        return A
+
+
+def _blocky_places(
+    A: sp.csr_matrix, nodes: NDArray[np.int64]
+) -> tuple[list[NDArray[np.int64]], NDArray[np.int64], NDArray[np.int64]] | None:
+    """Where the rows and columns of ``nodes`` are stored in ``A``, if node-blocky there.
+
+    Returns, per node, the (3, len) data positions of its 3 rows (which share one sorted
+    pattern), the positions of the first of the 3 consecutive column entries of each stored
+    block in a node's columns, and the index into ``nodes`` of each such block's node; None when
+    the pattern is not blocky there.
+    """
+    if not A.has_sorted_indices:
+        return None
+    indices, indptr = A.indices, A.indptr
+    rows = []
+    for a in nodes:
+        s0, s1, s2, s3 = indptr[3 * a : 3 * a + 4]
+        ln = s1 - s0
+        if s2 - s1 != ln or s3 - s2 != ln:
+            return None
+        p = np.arange(s0, s1)
+        if not (np.array_equal(indices[p], indices[p + ln])
+                and np.array_equal(indices[p], indices[p + 2 * ln])):
+            return None
+        rows.append(np.stack([p, p + ln, p + 2 * ln]))
+    lookup = np.full(A.shape[0] // 3, -1, dtype=np.int64)
+    lookup[nodes] = np.arange(nodes.size)
+    owner = lookup[indices // 3]
+    hit = np.flatnonzero(owner >= 0)
+    first = hit[indices[hit] % 3 == 0]
+    if first.size * 3 != hit.size or (first.size and first.max() + 2 >= indices.size):
+        return None
+    if not (
+        np.array_equal(indices[first + 1], indices[first] + 1)
+        and np.array_equal(indices[first + 2], indices[first] + 2)
+        and np.array_equal(  # and in one row
+            np.searchsorted(indptr, first, "right"), np.searchsorted(indptr, first + 2, "right")
+        )
+    ):
+        return None
+    return rows, first, owner[first]
 
 
 def _block_diag(blocks: Array) -> sp.csr_matrix:

@@ -262,7 +262,8 @@ class _Increment:
         self.c = constraints
         self.opt = options
         n_dofs = assembler.n_dofs
-        self.T = constraints.transformation(assembler.n_nodes)
+        self.rotated = constraints.rotated  # some constrained frames are turned
+        self._T: sp.csr_matrix | None = None  # their transformation, built when first needed
         self.pd = constraints.prescribed_dofs()
         mask = np.ones(n_dofs, dtype=bool)
         mask[self.pd] = False
@@ -328,7 +329,7 @@ class _Increment:
         diff = now.minus(then)
         if diff.rank == 0 or diff.rank > self.opt.max_low_rank_terms:
             return None
-        U = diff.columns if self.T is None else (self.T.T @ diff.columns)
+        U = diff.columns if not self.rotated else (self.transformation().T @ diff.columns)
         U = np.asarray(U.toarray())  # (3n, r), r <= max_low_rank_terms: as dense as its use
         corrected = CorrectedSolve(
             self.fact.solve,  # type: ignore[arg-type]
@@ -377,11 +378,11 @@ class _Increment:
         parts = condensed_parts(K) if self.mixed else None
         if parts is None:
             K = summed_matrix(K)
-            K_loc = (self.T.T @ K @ self.T).tocsr() if self.T is not None else K
+            K_loc = self.c.local_matrix(K) if self.rotated else K
             K_fp = K_loc[self.free][:, self.pd]
         else:  # the mixed factor needs only the parts; the prescribed columns come from them
-            if self.T is not None:
-                parts = parts.transformed(self.T)
+            if self.rotated:
+                parts = parts.transformed(self.transformation())
             K_loc = parts.local
             K_fp = parts.block(self.free, self.pd)
         self.fact = None  # free the old factorization before computing the next
@@ -398,11 +399,18 @@ class _Increment:
         self.fact_iterations = 0
         return K
 
+    def transformation(self) -> sp.csr_matrix:
+        """T (3n, 3n), u_global = T u_local (built once per increment, when first needed)."""
+        if self._T is None:
+            self._T = self.c.transformation(self.asm.n_nodes)
+            assert self._T is not None
+        return self._T
+
     def local(self, vec: Array) -> Array:
-        return self.c.to_local(vec) if self.T is not None else vec
+        return self.c.to_local(vec) if self.rotated else vec
 
     def glob(self, vec: Array) -> Array:
-        return self.c.to_global(vec) if self.T is not None else vec
+        return self.c.to_global(vec) if self.rotated else vec
 
     def run(
         self,
