@@ -72,19 +72,25 @@ def _compile() -> Any:
 
     @numba.njit(cache=True, fastmath=False, nogil=True)
     def assemble_pressure(
-        u, tets, G, V, mu, p, beta_lam, neo, coo_to_csr, want_K, force, data, dtheta
+        u, tets, G, V, mu, p, beta_lam, neo, coo_to_csr, want_K, force, data, dtheta, local
     ):
         """Element forces and blocks: deviatoric part (lambda = 0) plus the element pressure p.
 
         ``f_ai = f_dev + p dtheta_ai`` with ``dtheta = J s`` (neo-Hookean) or ``G`` (linear);
         ``K = mu (G_a . G_b) d_ik + c1 s_ak s_bi + c2 s_ai s_bk`` with ``c1 = mu - p J``,
         ``c2 = p J + beta lambda J^2`` (linear: s = G, c1 = mu, c2 = beta lambda).
+        ``local``: ``p`` holds lambda, and the element pressure is the plain tet's
+        ``lambda (J - 1)`` (linear: ``lambda tr eps``), found in the same pass. ``dtheta`` is
+        written where it has a row per element (a (1, 4, 3) array: not wanted). Returns the
+        smallest J (neo-Hookean; elements after an inverted one are skipped) or 1.
         """
         m = tets.shape[0]
         F = np.empty((3, 3))
         Fi = np.empty((3, 3))
         s = np.empty((4, 3))
         fe = np.empty((4, 3))
+        keep_dtheta = dtheta.shape[0] == m
+        J_min = 1.0
         for e in range(m):
             deformation_gradient(e, u, tets, G, F)
             mm, ve, pe = mu[e], V[e], p[e]
@@ -93,6 +99,12 @@ def _compile() -> Any:
                 A1 = F[1, 2] * F[2, 0] - F[1, 0] * F[2, 2]
                 A2 = F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0]
                 J = F[0, 0] * A0 + F[0, 1] * A1 + F[0, 2] * A2
+                if J < J_min:
+                    J_min = J
+                    if J <= 0.0:
+                        return J_min
+                if local:
+                    pe = pe * (J - 1.0)
                 inv = 1.0 / J
                 Fi[0, 0], Fi[1, 0], Fi[2, 0] = A0 * inv, A1 * inv, A2 * inv
                 Fi[0, 1] = (F[0, 2] * F[2, 1] - F[0, 1] * F[2, 2]) * inv
@@ -109,15 +121,19 @@ def _compile() -> Any:
                             acc += G[e, a, k] * Fi[k, i]
                             gf += G[e, a, k] * F[i, k]
                         s[a, i] = acc
-                        dtheta[e, a, i] = J * acc
+                        if keep_dtheta:
+                            dtheta[e, a, i] = J * acc
                         fe[a, i] = mm * gf - mm * acc + pe * J * acc
                 c1 = mm - pe * J
                 c2 = pe * J + beta_lam[e] * J * J
             else:
+                if local:
+                    pe = pe * (F[0, 0] + F[1, 1] + F[2, 2] - 3.0)
                 for a in range(4):
                     for i in range(3):
                         s[a, i] = G[e, a, i]
-                        dtheta[e, a, i] = G[e, a, i]
+                        if keep_dtheta:
+                            dtheta[e, a, i] = G[e, a, i]
                         acc = 0.0
                         for k in range(3):
                             eps = 0.5 * (F[i, k] + F[k, i]) - (1.0 if i == k else 0.0)
@@ -144,6 +160,7 @@ def _compile() -> Any:
                                 if i == k:
                                     val += gg
                                 data[coo_to_csr[row + 3 * b + k]] += ve * val
+        return J_min
 
     @numba.njit(cache=True, fastmath=False, nogil=True)
     def averaged_pressure(theta, V, corner_group, group_volume, group_lam, lam, beta, out):
@@ -212,7 +229,8 @@ class PressureKernels:
     ``theta(u)``: the volume measure (m,) of every element; ``averaged_pressure(theta)``: the
     nodal-volume tet's element pressures; ``element_terms(u, p, beta_lam, want_tangent)``:
     forces (3n,) N, the element blocks in the assembler's CSR data order (nnz,) N/mm (or None)
-    and ``dtheta`` (m, 4, 3) 1/mm, for element pressures ``p`` (m,) MPa.
+    and ``dtheta`` (m, 4, 3) 1/mm (or None when not wanted), for element pressures ``p`` (m,)
+    MPa.
     """
 
     def __init__(self, asm: Any, kernels: Any) -> None:
@@ -256,16 +274,27 @@ class PressureKernels:
         return theta
 
     def element_terms(
-        self, u: Array, p: Array, beta_lam: Array, want_tangent: bool
-    ) -> tuple[Array, Array | None, Array]:
-        """Forces, element-block CSR data (or None) and dtheta at u for pressures p."""
+        self,
+        u: Array,
+        p: Array,
+        beta_lam: Array,
+        want_tangent: bool,
+        want_dtheta: bool = True,
+        local: bool = False,
+    ) -> tuple[Array, Array | None, Array | None]:
+        """Forces, element-block CSR data (or None) and dtheta (or None) at u for pressures p.
+
+        ``local``: ``p`` is lambda (m,) and the pressures are the plain tet's, found in the
+        same pass (raises where J <= 0, as :meth:`theta`).
+        """
         a = self.asm
         m = a.tets.shape[0]
         force = np.zeros(a.n_dofs)
         data = np.zeros(a._nnz if want_tangent else 0)
-        dtheta = np.empty((m, 4, 3))
-        self._assemble(
-            np.ascontiguousarray(u, dtype=np.float64).reshape(-1),
+        dtheta = np.empty((m, 4, 3) if want_dtheta else (1, 4, 3))
+        uu = np.ascontiguousarray(u, dtype=np.float64).reshape(-1)
+        J_min = self._assemble(
+            uu,
             a.tets,
             a.G,
             a.V,
@@ -278,8 +307,11 @@ class PressureKernels:
             force,
             data,
             dtheta,
+            bool(local),
         )
-        return force, (data if want_tangent else None), dtheta
+        if self.neo and not J_min > 0:
+            self.theta(uu)  # raises ElementInversionError, naming the inverted elements
+        return force, (data if want_tangent else None), (dtheta if want_dtheta else None)
 
 
 def pressure_kernels_for(asm: Any) -> PressureKernels | None:
@@ -300,8 +332,8 @@ def compiled_force_and_tangent(
     if kern is None:
         raise ImportError("the compiled kernels need numba: pip install 'needleplan[fast]'")
     k = PressureKernels(asm, kern)
-    theta = k.theta(u)
-    force, data, _ = k.element_terms(u, asm.lam * theta, asm.lam, want_tangent)
+    lam = np.broadcast_to(np.asarray(asm.lam, dtype=np.float64), (asm.tets.shape[0],))
+    force, data, _ = k.element_terms(u, lam, lam, want_tangent, want_dtheta=False, local=True)
     if data is None:
         return force, None
     matrix = sp.csr_matrix(

@@ -146,10 +146,13 @@ class NodalVolumeAssembler(Assembler):
 
     def _compiled_terms(
         self, kern: PressureKernels, u: Array, want_tangent: bool
-    ) -> tuple[Array, Array | None, Array]:
+    ) -> tuple[Array, Array | None, Array | None]:
+        """Forces, element-block data and (with the tangent) dtheta, compiled."""
         theta = kern.theta(u)
         pbar = kern.averaged_pressure(theta)
-        return kern.element_terms(u, pbar, self.beta * self.lam, want_tangent)
+        return kern.element_terms(
+            u, pbar, self.beta * self.lam, want_tangent, want_dtheta=want_tangent
+        )
 
     def internal_force(self, u: Array) -> Array:
         """Internal nodal forces (3n,) N."""
@@ -208,6 +211,7 @@ class NodalVolumeAssembler(Assembler):
         """
         if (kern := self._compiled()) is not None:  # numba, when installed
             force, data, dtheta = self._compiled_terms(kern, u, True)
+            assert dtheta is not None
         else:
             force, data, dtheta = self._numpy_terms(u)
         local = sp.csr_matrix(
