@@ -380,12 +380,18 @@ class _Insertion(RunState):
         target = self.p + self.axial[nodes, None] * self.v  # on-axis targets of stuck/tip nodes
         target[slip] = self.p  # only the normal components of slipping nodes are used
         values = np.einsum("ij,kj->ki", self.R, target - self.X[nodes])
-        needle = NodalConstraints(nodes, frames, mask, values)
         forces = np.zeros((self.n, 3))
         if np.any(slip):
             lengths = friction_lengths(self.axial_positions(nodes, self.u), depth, self.cap)
             forces[nodes[slip]] = (self.law.kinetic_N_per_mm * lengths[slip])[:, None] * self.v
-        return NodalConstraints.concatenate([self.supports, needle]), forces
+        sup = self.supports  # and the needle's, in one set (one validation)
+        both = NodalConstraints(
+            np.concatenate([sup.nodes, nodes]),
+            np.concatenate([sup.frames, frames]),
+            np.concatenate([sup.prescribed, mask]),
+            np.concatenate([sup.values, values]),
+        )
+        return both, forces
 
     # ------------------------------------------------------------------ phases
     def enter(self) -> None:
