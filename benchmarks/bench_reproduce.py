@@ -56,7 +56,10 @@ def run_once(src: Path | None, workers: int, threads: int, extra: list[str]) -> 
 
 
 def task_times(data: dict) -> list[dict]:
-    """Every task's wall time (s) and simulation count from a reproduce.json."""
+    """Every method's and set's wall time (s) and simulation count from a reproduce.json.
+
+    The paper's rule runs in its set's linefit task: its time and simulations are its own.
+    """
     out = []
     groups = [(k, v) for k, v in data.items() if isinstance(v, list)]
     second = data.get("paper_resolution")
@@ -70,6 +73,7 @@ def task_times(data: dict) -> list[dict]:
             rob = e.get("robustness")
             if isinstance(rob, dict):
                 n += len(rob.get("perturbations") or [])
+            n -= e.get("shared_simulations", 0)  # poses its task had simulated for another method
             out.append({"group": group, "set": e.get("set"), "wall_s": e["wall_time_s"],
                         "simulations": n})
     return out
@@ -141,7 +145,7 @@ def main() -> None:
         if run.get("tasks"):
             n = sum(t["simulations"] for t in run["tasks"])
             md.append(
-                f"- {r['label']}: {len(run['tasks'])} tasks, {n} simulations counted, "
+                f"- {r['label']}: {len(run['tasks'])} methods and sets, {n} simulations, "
                 f"{run['task_time_s']:.1f} s of task time on {args.workers} workers in "
                 f"{run['wall_s']:.1f} s (parallel efficiency {run['parallel_efficiency']:.2f})"
             )

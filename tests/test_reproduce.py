@@ -172,11 +172,9 @@ def test_second_resolution_is_skipped_when_it_simulates_the_same():
     assert second_resolution_tasks(a, same, [5]) == []  # the preset's name alone changes nothing
     b = _tiny(20)
     tasks = second_resolution_tasks(a, b, [5, 9], robustness=True)
-    assert sorted((t.set_id, t.method) for t in tasks) == [
-        (5, "linefit"),
-        (5, "paper-rule"),
-        (9, "linefit"),
-        (9, "paper-rule"),
+    assert sorted((t.set_id, t.method, t.companions) for t in tasks) == [
+        (5, "linefit", ("paper-rule",)),
+        (9, "linefit", ("paper-rule",)),
     ]
     assert all(t.scenario["mesh"]["element_size_mm"] == 20 for t in tasks)
     assert [t.robustness for t in tasks if t.method == "linefit"] == [True, True]
@@ -241,8 +239,9 @@ def test_reproduce_runs_a_second_resolution_that_simulates_the_same_only_once():
 
 
 def test_paper_rule_runs_separately_unless_the_scenario_is_the_paper_rule(tmp_path):
-    """The default's tighter stop is not the paper's: the paper's rule is its own task, with
-    the paper's 1 % stop; a scenario that is the paper's rule runs it once."""
+    """The default's tighter stop is not the paper's: the paper's rule is run too, with the
+    paper's 1 % stop, in its set's linefit task (sharing the poses both simulate: the same
+    results as a task of its own); a scenario that is the paper's rule runs it once."""
     from needleplan.experiments.paper import Task, run_task
     from needleplan.experiments.reproduce import build_tasks, follows_paper_rule
     from needleplan.planning.linefit import PAPER_STOP_RULE
@@ -251,11 +250,9 @@ def test_paper_rule_runs_separately_unless_the_scenario_is_the_paper_rule(tmp_pa
     sc = load_scenario(None, ["mesh.preset=uniform", "mesh.element_size_mm=25"])
     assert sc.optimizer.adaptive_damping is False and not follows_paper_rule(sc)
     tasks = build_tasks(sc, [5, 9], [], False, 8)
-    assert sorted((t.set_id, t.method) for t in tasks) == [
-        (5, "linefit"),
-        (5, "paper-rule"),
-        (9, "linefit"),
-        (9, "paper-rule"),
+    assert sorted((t.set_id, t.method, t.companions) for t in tasks) == [
+        (5, "linefit", ("paper-rule",)),
+        (9, "linefit", ("paper-rule",)),
     ]
     rule = [
         f"optimizer.{k}={v}"
@@ -266,7 +263,10 @@ def test_paper_rule_runs_separately_unless_the_scenario_is_the_paper_rule(tmp_pa
     paper = load_scenario(None, ["mesh.preset=uniform", "mesh.element_size_mm=25", *rule])
     assert follows_paper_rule(paper)
     tasks = build_tasks(paper, [5, 9], [], False, 8)
-    assert sorted((t.set_id, t.method) for t in tasks) == [(5, "linefit"), (9, "linefit")]
+    assert sorted((t.set_id, t.method, t.companions) for t in tasks) == [
+        (5, "linefit", ()),
+        (9, "linefit", ()),
+    ]
     # the paper-rule task stops by the paper's rule whatever the scenario's: on a coarse mesh
     # with 5 mm steps it takes no more simulations than the tight scenario's own method
     coarse = ["mesh.preset=uniform", "mesh.element_size_mm=25", "simulation.step_mm=5"]
@@ -276,3 +276,22 @@ def test_paper_rule_runs_separately_unless_the_scenario_is_the_paper_rule(tmp_pa
     same = run_task(Task(5, "linefit", load_scenario(None, [*coarse, *rule]).model_dump()))
     assert loose["n_simulations"] == same["n_simulations"] <= tight["n_simulations"]
     assert loose["last_error_mm"] == pytest.approx(same["last_error_mm"], abs=1e-9)
+    # in one task, the paper's rule after linefit: both results as in tasks of their own (a
+    # simulation is a pure function of its inputs), the poses they share simulated once
+    both = run_task(Task(5, "linefit", raw, companions=("paper-rule",)))
+    (shared,) = both.pop("companions")
+    timeless = ("wall_time_s", "shared_simulations")
+    assert {k: v for k, v in both.items() if k not in timeless} == {
+        k: v for k, v in tight.items() if k not in timeless
+    }
+    assert {k: v for k, v in shared.items() if k not in timeless} == {
+        k: v for k, v in loose.items() if k not in timeless
+    }
+    common = 0
+    for a, b in zip(tight["iterations"], loose["iterations"], strict=False):
+        if a["parameters"] != b["parameters"]:
+            break
+        common += 1
+    assert shared["shared_simulations"] == common >= 1
+    with pytest.raises(ValueError, match="companion"):
+        run_task(Task(5, "linear", raw, companions=("paper-rule",)))

@@ -85,6 +85,9 @@ class Task:
     scenario: dict[str, Any]
     max_evaluations: int = 40
     robustness: bool = False  # re-simulate the plan at depth +/- 0.5 mm, heading +/- 0.5 deg
+    #: methods run in the same task after ``method`` (only "paper-rule" after "linefit"):
+    #: they share its simulations of the same poses, their results come in "companions"
+    companions: tuple[str, ...] = ()
 
 
 def _front(sc: Scenario) -> FrontPlane:
@@ -110,6 +113,26 @@ def _simulator(
     return simulate, problem.tissue.mesh.n_nodes
 
 
+class _Memo:
+    """``simulate(pose)`` that remembers its results by pose, for the methods of one task.
+
+    The same pose gives the same answer: a simulation is a pure function of its inputs.
+    """
+
+    def __init__(self, simulate: Callable[[NeedlePose], np.ndarray]) -> None:
+        self.simulate = simulate
+        self.done: dict[tuple[bytes, bytes, float], np.ndarray] = {}
+        self.hits = 0
+
+    def __call__(self, pose: NeedlePose) -> np.ndarray:
+        key = (pose.insertion_point.tobytes(), pose.direction.tobytes(), float(pose.depth_mm))
+        if key in self.done:
+            self.hits += 1
+        else:
+            self.done[key] = self.simulate(pose)
+        return self.done[key].copy()
+
+
 def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Run one task; returns a JSON-ready dictionary. Pure, apart from ``report`` messages."""
     from threadpoolctl import threadpool_limits
@@ -123,58 +146,83 @@ def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None)
         if report is not None:
             report({"set": task.set_id, "method": task.method, **msg})
 
+    bad = [m for m in task.companions if (task.method, m) != ("linefit", "paper-rule")]
+    if bad:
+        raise ValueError(f"{task.method!r} tasks take no companion {bad[0]!r}")
     with threadpool_limits(limits=1):
         opt = sc.optimizer
         if task.method in ("linefit", "linear", "paper-rule"):
             model = "linear" if task.method == "linear" else None
             simulate, n_nodes = _simulator(sc, targets, model)
+            if task.companions:
+                simulate = _Memo(simulate)
             mesh = sc.load_mesh()
-            done: list[PlanIteration] = []
 
-            def on_iteration(it: PlanIteration) -> None:
-                done.append(it)
-                say(iteration=len(done), error_mm=it.error_mm)
+            def plan(method: str) -> dict[str, Any]:
+                done: list[PlanIteration] = []
 
-            stop = PAPER_STOP_RULE if task.method == "paper-rule" else opt.stop_rule
-            res = optimize_insertion(
-                simulate,
-                targets,
-                plane,
-                tolerance_rel=stop[0],
-                max_iterations=opt.max_iterations,
-                min_step_mm=stop[1],
-                min_step_deg=stop[2],
-                callback=on_iteration,
-                damping=opt.adaptive_damping and task.method != "paper-rule",
-                depth_limit=lambda pose: depth_inside(mesh, pose),
-            )
-            final = res.final
-            out: dict[str, Any] = {
-                "set": task.set_id,
-                "method": task.method,
-                "targets": targets.tolist(),
-                "converged": res.converged,
-                "stop_reason": res.stop_reason,
-                "iterations": [it.to_dict() for it in res.iterations],
-                "n_simulations": len(res.iterations),
-                "first_error_mm": res.iterations[0].error_mm,
-                "last_error_mm": final.error_mm,
-                "insertion_point": final.pose.insertion_point.tolist(),
-                "yaw_deg": final.pose.yaw_deg,
-                "pitch_deg": final.pose.pitch_deg,
-                "depth_mm": final.pose.depth_mm,
-                "plan": res.plan_dict(),
-                "residual_ratio": final.residual_ratio,
-                "step_ratio": final.step_ratio,
-                "mesh_nodes": n_nodes,
-                "robustness": None,
-            }
+                def on_iteration(it: PlanIteration) -> None:
+                    done.append(it)
+                    say(iteration=len(done), error_mm=it.error_mm)
+
+                stop = PAPER_STOP_RULE if method == "paper-rule" else opt.stop_rule
+                res = optimize_insertion(
+                    simulate,
+                    targets,
+                    plane,
+                    tolerance_rel=stop[0],
+                    max_iterations=opt.max_iterations,
+                    min_step_mm=stop[1],
+                    min_step_deg=stop[2],
+                    callback=on_iteration,
+                    damping=opt.adaptive_damping and method != "paper-rule",
+                    depth_limit=lambda pose: depth_inside(mesh, pose),
+                )
+                final = res.final
+                return {
+                    "set": task.set_id,
+                    "method": method,
+                    "targets": targets.tolist(),
+                    "converged": res.converged,
+                    "stop_reason": res.stop_reason,
+                    "iterations": [it.to_dict() for it in res.iterations],
+                    "n_simulations": len(res.iterations),
+                    "first_error_mm": res.iterations[0].error_mm,
+                    "last_error_mm": final.error_mm,
+                    "insertion_point": final.pose.insertion_point.tolist(),
+                    "yaw_deg": final.pose.yaw_deg,
+                    "pitch_deg": final.pose.pitch_deg,
+                    "depth_mm": final.pose.depth_mm,
+                    "plan": res.plan_dict(),
+                    "residual_ratio": final.residual_ratio,
+                    "step_ratio": final.step_ratio,
+                    "mesh_nodes": n_nodes,
+                    "robustness": None,
+                    "_final": final,
+                }
+
+            out: dict[str, Any] = plan(task.method)
+            final = out.pop("_final")
             if task.robustness:
                 from needleplan.planning.robustness import plan_robustness
 
                 say(robustness=True)
                 rob = plan_robustness(simulate, final.pose, final.targets_final)
                 out["robustness"] = rob.to_dict()
+            if task.companions:
+                assert isinstance(simulate, _Memo)
+                out["wall_time_s"] = time.perf_counter() - t0
+                companions = []
+                for method in task.companions:
+                    t1, hits = time.perf_counter(), simulate.hits
+                    other = plan(method)
+                    other.pop("_final")
+                    # simulations this method shares with the ones before it in the task
+                    other["shared_simulations"] = simulate.hits - hits
+                    other["wall_time_s"] = time.perf_counter() - t1
+                    companions.append(other)
+                out["companions"] = companions
+                return out
             if task.method == "linear":
                 # the linear plan inserted into the (true) neo-Hookean tissue
                 nh, _ = _simulator(sc, targets, "neo-hookean")

@@ -77,16 +77,33 @@ def build_tasks(
     """The task list, longest first (Nelder-Mead, then the paper's method, then linear).
 
     With ``robustness`` the plans of the scenario's own method (``linefit``) are re-simulated
-    at depth +/- 0.5 mm and heading +/- 0.5 deg.
+    at depth +/- 0.5 mm and heading +/- 0.5 deg. The paper's rule (unless the scenario's own
+    method is the paper's) runs in its set's ``linefit`` task, after it: the two start alike
+    and part only where the stop rules or the damping do, so the paper's rule re-simulates
+    none of the poses they share (:func:`task_results` lists it as its own result).
     """
     raw = scenario.model_dump(mode="json")
     tasks = [Task(s, "nelder-mead", raw, max_evaluations) for s in baseline_sets]
-    tasks += [Task(s, "linefit", raw, robustness=robustness) for s in sets]
-    if not follows_paper_rule(scenario):
-        tasks += [Task(s, "paper-rule", raw) for s in sets]
+    companions = () if follows_paper_rule(scenario) else ("paper-rule",)
+    tasks += [
+        Task(s, "linefit", raw, robustness=robustness, companions=companions) for s in sets
+    ]
     if compare_linear:
         tasks += [Task(s, "linear", raw) for s in sets]
     return tasks
+
+
+def task_results(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One result per method and set: each task's, then its companions' (same task).
+
+    The companions are the methods run in a task after its own (``Task.companions``).
+    """
+    out: list[dict[str, Any]] = []
+    for r in results:
+        r = dict(r)
+        companions = r.pop("companions", [])
+        out += [r, *companions]
+    return out
 
 
 def follows_paper_rule(scenario: Scenario) -> bool:
@@ -213,11 +230,11 @@ def run_reproduction(
     second = second_resolution_tasks(sc, paper_scenario, sets, robustness)
     keys = [task_key(t) for t in tasks] + [task_key(t, "paper-resolution-") for t in second]
     results = run_tasks(tasks + second, workers, progress, keys)
-    main = _table2_entries(results[: len(tasks)])
+    main = _table2_entries(task_results(results[: len(tasks)]))
     paper_resolution: dict[str, Any] | None = None
     if paper_scenario is not None:
         # when it simulates the same as ``scenario``, its results are the top-level ones
-        other = _table2_entries(results[len(tasks) :]) if second else None
+        other = _table2_entries(task_results(results[len(tasks) :])) if second else None
         paper_resolution = {
             "same_as_default": other is None,
             "sets": other["sets"] if other else [],
