@@ -197,10 +197,9 @@ def _blocky_places(
                 and np.array_equal(indices[p], indices[p + 2 * ln])):
             return None
         rows.append(np.stack([p, p + ln, p + 2 * ln]))
-    lookup = np.full(A.shape[0] // 3, -1, dtype=np.int64)
-    lookup[nodes] = np.arange(nodes.size)
-    owner = lookup[indices // 3]
-    hit = np.flatnonzero(owner >= 0)
+    in_turned = np.zeros(A.shape[1], dtype=bool)
+    in_turned[(3 * nodes[:, None] + np.arange(3)).ravel()] = True
+    hit = np.flatnonzero(in_turned[indices])  # entries in the turned nodes' columns
     first = hit[indices[hit] % 3 == 0]
     if first.size * 3 != hit.size or (first.size and first.max() + 2 >= indices.size):
         return None
@@ -212,7 +211,9 @@ def _blocky_places(
         )
     ):
         return None
-    return rows, first, owner[first]
+    lookup = np.full(A.shape[1] // 3, -1, dtype=np.int64)
+    lookup[nodes] = np.arange(nodes.size)
+    return rows, first, lookup[indices[first] // 3]
 
 
 def _block_diag(blocks: Array) -> sp.csr_matrix:
