@@ -124,7 +124,7 @@ def main() -> None:
         f"{info['load_avg_1min']:.1f} at start), `--workers {args.workers}`; "
         f"`python benchmarks/bench_reproduce.py {' '.join(sys.argv[1:])}`. The baseline "
         "ran Nelder-Mead on sets 1, 5, 9, the paper's rule on 9 sets and the linear model; "
-        "today's command also runs the tight stop rule, the paper's rule as its own task and "
+        "today's command also runs the tight stop rule, the paper's rule as its own method and "
         "six robustness insertions per plan, on the embedded model: only the same-work row's "
         "ratio compares the same work.",
         "",
