@@ -158,7 +158,8 @@ def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None)
                 simulate = _Memo(simulate)
             mesh = sc.load_mesh()
 
-            def plan(method: str) -> dict[str, Any]:
+            def plan(method: str) -> tuple[dict[str, Any], PlanIteration]:
+                """The method's plan: its result (JSON-ready) and its last iteration."""
                 done: list[PlanIteration] = []
 
                 def on_iteration(it: PlanIteration) -> None:
@@ -198,11 +199,9 @@ def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None)
                     "step_ratio": final.step_ratio,
                     "mesh_nodes": n_nodes,
                     "robustness": None,
-                    "_final": final,
-                }
+                }, final
 
-            out: dict[str, Any] = plan(task.method)
-            final = out.pop("_final")
+            out, final = plan(task.method)
             if task.robustness:
                 from needleplan.planning.robustness import plan_robustness
 
@@ -215,8 +214,7 @@ def run_task(task: Task, report: Callable[[dict[str, Any]], None] | None = None)
                 companions = []
                 for method in task.companions:
                     t1, hits = time.perf_counter(), simulate.hits
-                    other = plan(method)
-                    other.pop("_final")
+                    other, _ = plan(method)
                     # simulations this method shares with the ones before it in the task
                     other["shared_simulations"] = simulate.hits - hits
                     other["wall_time_s"] = time.perf_counter() - t1

@@ -62,7 +62,7 @@ class NodalConstraints:
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
         # the nodes whose frame is not the global axes (the others need no rotation)
-        turned = ~np.all(np.abs(frames - np.eye(3)) <= 1e-12, axis=(1, 2)) if k else nodes > 0
+        turned = ~np.all(np.abs(frames - np.eye(3)) <= 1e-12, axis=(1, 2))
         object.__setattr__(self, "_turned", (nodes[turned], frames[turned]))
 
     # ------------------------------------------------------------------ constructors

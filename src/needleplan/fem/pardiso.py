@@ -202,8 +202,6 @@ class _Handle:
         # iterates anyway).
         self.iparm[7] = 0
         self.iparm[18] = -1  # report the factorization's flops (after the analysis)
-        if self.single and self.mtype == -2:
-            self.iparm[20] = 0  # 1x1 diagonal pivots (see the module docstring)
         self.key = None
         self.factored = False
 
@@ -303,8 +301,8 @@ class PardisoSolver:
     single_precision = True
     #: a factorization's flop is worth this many solve flops (``linsolve.refactor_flop_ratio``):
     #: the band mesh's single-precision factor takes 2129 Mflop in about 0.16 s and its solve
-    #: 13.6 Mflop in about 5 ms (5x the rate), and an iteration also evaluates the forces; set
-    #: 5 on the band mesh, alternating in one process: 4 -> 0.89x, 8 -> 0.85-0.94x, 16 ->
+    #: 13.6 Mflop in about 5 ms (5x the rate), and an iteration also evaluates the forces;
+    #: target set 5 on the band mesh, alternating in one process: 4 -> 0.89x, 8 -> 0.85-0.94x, 16 ->
     #: 0.98x of the time without the rule (473 -> 403 iterations for 10 -> 12 factorizations
     #: at 8); at the paper's resolution 0.95-0.97x at 4, 8 and 16
     refactor_flop_ratio = 8.0
@@ -458,7 +456,9 @@ class PardisoSolver:
         h = self._take(key, mtype, single)
         h.threads = self._threads(n)
         if h.single and mtype == -2:
-            h.iparm[20] = 0  # every factorization tries 1x1 pivots first (its own history only)
+            # 1x1 diagonal pivots (module docstring), tried first by every factorization, so
+            # that a fallback to 2x2 pivots below leaves no history on the handle
+            h.iparm[20] = 0
         try:
             if h.key == key:
                 h.call(22, A)
