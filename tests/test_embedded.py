@@ -325,8 +325,9 @@ def test_the_straight_path_seed_spares_the_analyses_of_a_growing_coupling(monkey
     monkeypatch.setattr(em.EmbeddedInsertion, "path_coupling", lambda self: None)
     grown = npl.simulate(sc)[0]
     patterns_grown = len(set(keys))
-    # measured: 2 patterns against 4 (the whole depth with Pardiso: 2 analyses against 8)
-    assert patterns_seeded <= 2 < patterns_grown
+    # measured: 1 pattern against 2 (at 45 and 55 mm: 1 against 3); the run's seed of the
+    # tissue's own pattern and free dofs (needleplan.insertion.RunState) is in both
+    assert patterns_seeded == 1 < patterns_grown
     np.testing.assert_allclose(seeded.targets_final, grown.targets_final, atol=1e-6)
 
 

@@ -381,6 +381,47 @@ def test_a_seeded_memory_has_the_seed_from_the_first_matrix_on(rng):
         mem.seed(sp.csr_matrix((3, 4)))
 
 
+def test_seeds_add_up_and_expected_free_dofs_keep_the_block(rng):
+    """Two seeds store the union of their entries; dofs named by ``expect_free`` sit in the
+    factored block (pinned) from the first factorization, so one freed later neither grows the
+    block nor changes its pattern; every solve is the extracted block's."""
+    from needleplan.fem.linsolve import PatternMemory, factorize_free, pattern_key
+
+    A = laplacian_3d(4, 1.0)  # 64 dofs
+    n = A.shape[0]
+    one = sp.csr_matrix(([1.0, 1.0], ([5, 60], [60, 5])), shape=A.shape)
+    two = sp.csr_matrix(([1.0, 1.0], ([7, 9], [9, 7])), shape=A.shape)
+    mem = PatternMemory()
+    mem.seed(one)
+    mem.seed(two)
+    assert set(zip(*mem.expected.nonzero(), strict=True)) == {(5, 60), (60, 5), (7, 9), (9, 7)}
+    with pytest.raises(ValueError, match="cannot join"):
+        mem.seed(sp.identity(3, format="csr"))
+
+    seen = []
+
+    class Spy(ScipySolver):
+        def factorize(self, matrix, single=False):
+            seen.append((matrix.shape, pattern_key(sp.csr_matrix(matrix))))
+            return super().factorize(matrix, single)
+
+    supports = np.arange(3)  # never free
+    may_be_free = np.ones(n, dtype=bool)
+    may_be_free[supports] = False
+    for expect in (True, False):
+        memory = PatternMemory()
+        if expect:
+            memory.expect_free(may_be_free)
+        for later_freed in (False, True):  # dof 10 prescribed first, freed afterwards
+            free = np.setdiff1d(np.arange(3, n), [] if later_freed else [10])
+            b = rng.standard_normal(free.size)
+            x = factorize_free(Spy("rcm"), A, free, memory=memory)(b)
+            np.testing.assert_allclose(x, np.linalg.solve(A.toarray()[np.ix_(free, free)], b))
+    # expected: both factorizations on the 61-dof block; without: 60 dofs, then 61
+    assert [shape for shape, _ in seen] == [(61, 61), (61, 61), (60, 60), (61, 61)]
+    assert seen[0][1] == seen[1][1]
+
+
 def test_auto_hands_its_solver_every_free_block_on_one_pattern(rng):
     """``"auto"`` (the default) reuses analyses as the solver it resolves to: every free set
     reaches that solver as the pinned whole matrix, one pattern (before, AutoSolver hid the

@@ -282,12 +282,20 @@ def test_a_kept_factorization_is_freed_before_the_next_is_computed(model, extra)
     assert result.steps[-1].depth_mm == pytest.approx(20.0)
 
 
-def test_an_insertion_factors_on_few_patterns_and_depends_on_its_inputs_only():
-    """One pattern memory per run: the factorizations of an insertion reach the solver on a
-    few sparsity patterns (so a solver analyses a few times, not at every factorization), the
-    answer is that of factoring each extracted block to solver tolerance, and a second run in
-    the same process gives the same numbers bit for bit (a run does not inherit the patterns
-    of the runs before it)."""
+@pytest.mark.parametrize(
+    "model",
+    [[], ['interaction.model="nodal"', 'material.element="linear_tet"']],
+    ids=["embedded", "nodal"],
+)
+def test_an_insertion_factors_on_one_pattern_and_depends_on_its_inputs_only(model):
+    """One pattern memory per run: the factorizations of an insertion reach the solver on one
+    sparsity pattern (so a solver analyses once, not at every factorization), the answer is
+    that of factoring each extracted block to solver tolerance, and a second run in the same
+    process gives the same numbers bit for bit (a run does not inherit the patterns of the
+    runs before it). The one pattern needs the run's seeds: the tissue's own pattern (entries
+    that vanish at rest, dropped by sparse sums, came back at the second factorization), every
+    dof but the supports' kept in the block (the paper's needle frees a node's axial component
+    after its first step) and, embedded, the couplings along the needle's path."""
     import scipy.sparse as sp
 
     import needleplan as npl
@@ -321,6 +329,7 @@ def test_an_insertion_factors_on_few_patterns_and_depends_on_its_inputs_only():
         "needle.depth_mm=30",
         "simulation.newton_reuse_ratio=0.6",
         "simulation.newton_low_rank_terms=0",
+        *model,
     ]
     runs = [
         npl.simulate(load_scenario(None, [*base, f"simulation.linear_solver='{name}'"]))[0]
@@ -328,9 +337,10 @@ def test_an_insertion_factors_on_few_patterns_and_depends_on_its_inputs_only():
     ]
     per_run = len(keys) // 2
     assert per_run >= 8
-    # measured: 2 patterns for 11 factorizations (8 for 14 before the embedded needle seeded
-    # its path's couplings); every extracted block has a pattern of its own
-    assert len(set(keys[:per_run])) <= 0.6 * per_run < len(set(plain))
+    # measured: 1 pattern for 11 factorizations (embedded; 2 before the run's seeds, 8 before
+    # the embedded needle seeded its path's couplings), 1 for 13 (nodal; 2 before); every
+    # extracted block has a pattern of its own
+    assert len(set(keys[:per_run])) == 1 < len(set(plain))
     assert keys[:per_run] == keys[per_run:]  # the second run starts afresh
     np.testing.assert_array_equal(runs[0].displacement, runs[1].displacement)
     np.testing.assert_allclose(runs[0].targets_final, runs[2].targets_final, atol=1e-6)

@@ -288,6 +288,14 @@ class RunState:
         self.puncture_depth: float | None = None
         self.factorization: Any = None  # reduced tangent factorization, reused between solves
         self.patterns = PatternMemory()  # this run's sparsity patterns (a few analyses per run)
+        # stored from the first factorization on: entries that vanish in the reference state
+        # (dropped by sparse sums) then do not make the second one analyse a new pattern
+        self.patterns.seed(self.asm.tangent_pattern())
+        # and every dof but the supports' may be free: a needle node released later (or one
+        # free at first and prescribed later) keeps the factored block's size
+        may_be_free = np.ones(3 * self.n, dtype=bool)
+        may_be_free[self.supports.prescribed_dofs()] = False
+        self.patterns.expect_free(may_be_free)
 
     def take_factorization(self) -> Any:
         """The kept factorization, handed over to the next solve.

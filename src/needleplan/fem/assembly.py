@@ -134,6 +134,18 @@ class Assembler:
             self.tets, self.n_nodes
         )
 
+    def tangent_pattern(self) -> sp.csr_matrix:
+        """The tangent's structural pattern (3n, 3n), ones: every dof pair two elements share.
+
+        Assembled tangents are stored on it, but entries that vanish in a state (at u = 0 on a
+        structured mesh some do) are dropped by sparse sums; a run that seeds its factorization
+        patterns with this one (:meth:`~needleplan.fem.linsolve.PatternMemory.seed`) keeps its
+        first factorization's analysis when they reappear.
+        """
+        return sp.csr_matrix(
+            (np.ones(self._nnz), self._indices, self._indptr), shape=(self.n_dofs, self.n_dofs)
+        )
+
     # ------------------------------------------------------------------ kinematics
     def deformation_gradient(self, u: Array) -> Array:
         """F (m, 3, 3) for nodal displacements u (n, 3) mm."""

@@ -467,6 +467,7 @@ class PatternMemory:
         self.reference: OrderedDict[tuple[int, int], sp.csr_matrix] = OrderedDict()
         self.growths = 0  # times a reference pattern grew (or was made)
         self.expected: sp.csr_matrix | None = None  # entries stored from the start (seed)
+        self.may_be_free: NDArray[np.bool_] | None = None  # dofs kept from the start
 
     def seed(self, pattern: sp.spmatrix) -> None:
         """Entries (N, N) that later matrices will have: store them from the first on.
@@ -476,13 +477,21 @@ class PatternMemory:
         grow, and be analysed again, as the coupling reaches new entries. Every matrix of
         :func:`factorize_free` whose leading block is N x N (the mixed form's included) gets
         these entries as explicit zeros where it has none. Give whole 3 x 3 node blocks, so that
-        the pattern holds in any per-node frames.
+        the pattern holds in any per-node frames. Seeds add up: a second one joins the first
+        (same shape).
         """
         P = sp.csr_matrix(pattern, dtype=np.float64)
         if P.shape[0] != P.shape[1]:
             raise ValueError(f"a seed pattern must be square, got {P.shape}")
         P.sum_duplicates()
         P.data[:] = 1.0
+        if self.expected is not None:
+            if self.expected.shape != P.shape:
+                raise ValueError(
+                    f"a seed of shape {P.shape} cannot join the seed of shape {self.expected.shape}"
+                )
+            P = (self.expected + P).tocsr()
+            P.data[:] = 1.0
         self.expected = P
 
     def seeded(self, M: sp.csr_matrix, keep: NDArray[np.int64] | None = None) -> sp.csr_matrix:
@@ -510,9 +519,27 @@ class PatternMemory:
     def __repr__(self) -> str:
         return f"PatternMemory(sizes={list(self.ever_free)}, growths={self.growths})"
 
+    def expect_free(self, mask: NDArray[np.bool_]) -> None:
+        """Dofs (N,) that later factorizations may free: kept in the factored block from the first.
+
+        A simulation that knows which dofs can ever be free (all but the supports' prescribed
+        ones) says so, so that a dof freed later (a needle node released from its prescribed
+        position) does not grow the block and make it analysed again; the dofs of ``mask`` not
+        free in a factorization are pinned in it. Applies to matrices of N unknowns and to
+        larger ones whose leading block they are (the mixed form: its extra unknowns are free).
+        """
+        self.may_be_free = np.asarray(mask, dtype=bool).reshape(-1).copy()
+
     def free_so_far(self, n: int, free: NDArray[np.int64]) -> NDArray[np.bool_]:
-        """(n,) mask of the dofs free in any factorization of size n so far, ``free`` included."""
+        """(n,) mask of the dofs free in any factorization of size n so far, ``free`` included.
+
+        With :meth:`expect_free` the dofs it names count as free from the first factorization.
+        """
         ever = self.ever_free.get(n)
+        if ever is None and self.may_be_free is not None and n >= self.may_be_free.size:
+            ever = np.ones(n, dtype=bool)
+            ever[: self.may_be_free.size] = self.may_be_free
+            self.ever_free[n] = ever
         if ever is None or not np.all(ever[free]):
             ever = np.zeros(n, dtype=bool) if ever is None else ever.copy()
             ever[free] = True
