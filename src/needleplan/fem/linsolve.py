@@ -386,6 +386,11 @@ class AutoSolver:
         return prefers_mixed_form(self.chosen())
 
     @property
+    def symmetric_upper(self) -> bool:
+        """Whether the chosen solver factors symmetric matrices given by their upper triangle."""
+        return takes_symmetric_upper(self.chosen())
+
+    @property
     def refactor_flop_ratio(self) -> float:
         """The chosen solver's :func:`refactor_flop_ratio`."""
         return refactor_flop_ratio(self.chosen())
@@ -468,6 +473,8 @@ class PatternMemory:
         self.growths = 0  # times a reference pattern grew (or was made)
         self.expected: sp.csr_matrix | None = None  # entries stored from the start (seed)
         self.may_be_free: NDArray[np.bool_] | None = None  # dofs kept from the start
+        # per block shape: the reference's upper triangle and its digest (built when asked)
+        self._upper: dict[tuple[int, int], tuple[sp.csr_matrix, bytes]] = {}
 
     def seed(self, pattern: sp.spmatrix) -> None:
         """Entries (N, N) that later matrices will have: store them from the first on.
@@ -548,6 +555,24 @@ class PatternMemory:
                 self.ever_free.popitem(last=False)
         return ever
 
+    def upper_reference(self, shape: tuple[int, int]) -> tuple[sp.csr_matrix, bytes] | None:
+        """The reference pattern of ``shape`` as its upper triangle, and that triangle's key.
+
+        Every diagonal entry is stored; the key is :func:`pattern_key`'s. None before a block
+        of that shape was factored.
+        """
+        ref = self.reference.get(shape)
+        if ref is None:
+            return None
+        got = self._upper.get(shape)
+        if got is None or got[0].shape != shape:
+            from needleplan.fem.pinned import upper_pattern
+
+            U = upper_pattern(ref)
+            got = (U, pattern_key(U))
+            self._upper[shape] = got
+        return got
+
     def on_reference_pattern(self, A: sp.csr_matrix) -> sp.csr_matrix:
         """A stored on the union of the patterns seen for its shape (explicit zeros added).
 
@@ -561,7 +586,8 @@ class PatternMemory:
             )
             self.growths += 1
             while len(self.reference) > self.keep:
-                self.reference.popitem(last=False)
+                gone, _ = self.reference.popitem(last=False)
+                self._upper.pop(gone, None)
             return A
         self.reference.move_to_end(A.shape)
         if np.array_equal(ref.indptr, A.indptr) and np.array_equal(ref.indices, A.indices):
@@ -571,6 +597,7 @@ class PatternMemory:
             self.reference[A.shape] = sp.csr_matrix(
                 (np.zeros(U.nnz), U.indices.copy(), U.indptr.copy()), shape=A.shape
             )
+            self._upper.pop(A.shape, None)
             self.growths += 1
         return U
 
@@ -707,9 +734,62 @@ def factorize_free(
         n = parts.local.shape[0]
         g = parts.weights.size
         free_mixed = np.r_[free, n + np.arange(g)]
-        inner = _factorize_block(s, parts.mixed_matrix(), free_mixed, single, memory)
+        inner = _factorize_pinned_upper(
+            s, parts.local, parts.C.T.tocsr(), -1.0 / parts.weights, free_mixed, single, memory
+        )
+        if inner is None:
+            inner = _factorize_block(s, parts.mixed_matrix(), free_mixed, single, memory)
         return _SchurFactor(inner, free.size, g)
-    return _factorize_block(s, sp.csr_matrix(matrix), free, single, memory)
+    matrix = sp.csr_matrix(matrix)
+    fast = _factorize_pinned_upper(s, matrix, None, None, free, single, memory)
+    return fast if fast is not None else _factorize_block(s, matrix, free, single, memory)
+
+
+def _factorize_pinned_upper(
+    s: LinearSolver,
+    leading: sp.csr_matrix,
+    coupling: sp.csr_matrix | None,
+    trailing: Array | None,
+    free: NDArray[np.int64],
+    single: bool,
+    memory: PatternMemory | None,
+) -> Solve | None:
+    """The pinned block of ``[[leading, coupling], [coupling^T, diag(trailing)]]``, factored.
+
+    Its upper triangle is built in one compiled pass (:mod:`needleplan.fem.pinned`), for a
+    solver that takes :class:`~needleplan.fem.pinned.SymmetricUpper` matrices (Pardiso); the
+    same matrix to the bit as :func:`_factorize_block` would hand it. None where that pass
+    cannot serve (no memory or no reference pattern yet, no numba, an unsymmetric ``leading``,
+    an entry outside the reference): then :func:`_factorize_block` does.
+    """
+    if memory is None or not takes_symmetric_upper(s) or not reuses_patterns(s):
+        return None
+    from needleplan.fem import pinned
+
+    if not pinned.available():
+        return None
+    n_all = leading.shape[0] + (0 if coupling is None else coupling.shape[1])
+    keep = np.flatnonzero(memory.free_so_far(n_all, free))
+    ref = memory.upper_reference((keep.size, keep.size))
+    if ref is None or not pinned.symmetric_by_probe(leading):
+        return None
+    upper, key = ref
+    inner_free = np.searchsorted(keep, free)
+    values = pinned.pinned_upper_values(leading, coupling, trailing, keep, inner_free, upper)
+    if values is None:
+        return None
+    memory.reference.move_to_end((keep.size, keep.size))
+    U = sp.csr_matrix((values, upper.indices, upper.indptr), shape=upper.shape, copy=False)
+    inner = _factor(s, pinned.SymmetricUpper(U, key), single)
+    return _FreeBlockFactor(inner, keep.size, inner_free)
+
+
+def takes_symmetric_upper(solver: str | LinearSolver) -> bool:
+    """Whether ``solver`` factors :class:`~needleplan.fem.pinned.SymmetricUpper` matrices.
+
+    A ``symmetric_upper`` attribute says.
+    """
+    return bool(getattr(get_linear_solver(solver), "symmetric_upper", False))
 
 
 def _factor(s: LinearSolver, A: sp.spmatrix, single: bool) -> Solve:

@@ -41,6 +41,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from needleplan.fem.linsolve import Factor, pattern_key, singular_error
+from needleplan.fem.pinned import SymmetricUpper
 
 Array = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -331,6 +332,14 @@ class PardisoSolver:
         """Whether tangents with condensed parts are factored in their mixed form."""
         return self.mixed_form and self.symmetric
 
+    @property
+    def symmetric_upper(self) -> bool:
+        """Whether :meth:`factorize` takes :class:`~needleplan.fem.pinned.SymmetricUpper`.
+
+        Such a matrix comes as its upper triangle and pattern key: nothing to prepare.
+        """
+        return self.symmetric
+
     def __repr__(self) -> str:
         return (
             f"PardisoSolver(symmetric={self.symmetric}, keep_idle={self.keep_idle}, "
@@ -444,15 +453,26 @@ class PardisoSolver:
             self.analyses += 1
         self._give_back(h)
 
-    def factorize(self, matrix: sp.spmatrix, single: bool = False) -> Factor:
+    def factorize(self, matrix: sp.spmatrix | SymmetricUpper, single: bool = False) -> Factor:
         """Factor ``matrix`` (square, sparse); the factor is freed when the result is dropped.
 
         ``single``: factor and solve in single precision (a preconditioner's factor, accurate
         to about 1e-5 relative; right-hand sides and solutions stay float64 for the caller).
+        A :class:`~needleplan.fem.pinned.SymmetricUpper` matrix is taken as it is (its upper
+        triangle and pattern key: no symmetry probe, no triangle to take, no digest to compute).
         """
-        A, mtype = self.prepare(matrix, single)
+        if isinstance(matrix, SymmetricUpper) and self.symmetric:
+            A, mtype, key = matrix.matrix, -2, matrix.key
+            if not np.all(np.isfinite(A.data)):
+                raise singular_error(" (non-finite entries)")
+            if single:
+                A = sp.csr_matrix((A.data.astype(np.float32), A.indices, A.indptr), shape=A.shape)
+        else:
+            if isinstance(matrix, SymmetricUpper):
+                matrix = matrix.full()
+            A, mtype = self.prepare(matrix, single)
+            key = pattern_key(A)
         n = A.shape[0]
-        key = pattern_key(A)
         h = self._take(key, mtype, single)
         h.threads = self._threads(n)
         if h.single and mtype == -2:
@@ -490,7 +510,11 @@ class PardisoSolver:
             # Pivots were perturbed (by 1e-8 of the norm): fine on an indefinite matrix, but on
             # a singular one the solution is garbage (a probe is not solved to 1e-6 relative:
             # condition number beyond ~1e10).
-            full = sp.csr_matrix(matrix, dtype=np.float64)
+            full = (
+                matrix.full()
+                if isinstance(matrix, SymmetricUpper)
+                else sp.csr_matrix(matrix, dtype=np.float64)
+            )
             probe = np.ones(n)
             x = solve(probe)
             if not (
