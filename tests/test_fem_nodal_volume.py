@@ -186,3 +186,35 @@ def test_full_stabilization_is_the_plain_linear_tet(two_material_mesh, rng):
     assert blend.strain_energy(u) == pytest.approx(plain.strain_energy(u), rel=1e-12)
     with pytest.raises(ValueError, match="stabilization"):
         NodalVolumeAssembler(mesh.nodes, mesh.tets, law, stabilization=1.5)
+
+
+@pytest.mark.parametrize("element", ["linear_tet", "nodal_volume_tet"])
+def test_moving_a_node_updates_only_its_elements_to_the_fresh_values(two_material_mesh, element):
+    """``set_reference(nodes, elements)`` (a relocation moves one node) computes the shape
+    gradients and volumes of the given elements again and keeps the others': the same arrays,
+    forces and nodal volumes to the bit as setting the whole reference afresh."""
+    from needleplan.fem.nodal_volume import make_assembler
+
+    mesh = two_material_mesh
+    lam = np.where(mesh.regions == 1, LAM, 0.33)
+    mu = np.where(mesh.regions == 1, MU, 0.0067)
+    law = NeoHookean(lam=lam, mu=mu)
+    asm = make_assembler(mesh.nodes, mesh.tets, law, element)
+    fresh = make_assembler(mesh.nodes, mesh.tets, law, element)
+    G_before = asm.G.copy()
+    old_G = asm.G  # an earlier holder keeps its array
+    node = int(np.argmin(np.linalg.norm(mesh.nodes - mesh.nodes.mean(axis=0), axis=1)))
+    moved = mesh.nodes.copy()
+    moved[node] += [0.4, -0.3, 0.2]
+    touched = np.flatnonzero(np.any(mesh.tets == node, axis=1))
+    asm.set_reference(moved, touched)
+    fresh.set_reference(moved)
+    np.testing.assert_array_equal(asm.G, fresh.G)
+    np.testing.assert_array_equal(asm.V, fresh.V)
+    assert asm.force_scale == fresh.force_scale
+    assert not np.array_equal(asm.G[touched], G_before[touched])
+    np.testing.assert_array_equal(old_G, G_before)
+    u = np.random.default_rng(3).normal(scale=0.1, size=3 * mesh.n_nodes)
+    np.testing.assert_array_equal(asm.internal_force(u), fresh.internal_force(u))
+    if element == "nodal_volume_tet":
+        np.testing.assert_array_equal(asm.group_volume, fresh.group_volume)

@@ -268,3 +268,34 @@ def test_the_compiled_walk_takes_the_numpy_walks_steps(phantom, locator):
     assert not ok_c[seeds < 0].any()
     with pytest.raises(ValueError, match="below"):
         locator.locate_from(pts[:2], np.array([0, phantom.n_elements]))
+
+
+@pytest.mark.parametrize("lazy", [False, True], ids=["eager", "lazy"])
+def test_a_locator_with_moved_nodes_is_the_one_built_for_the_moved_mesh(phantom, lazy):
+    """``move_nodes`` (the paper's mesh adaptation moves a node at every relocation) updates
+    the elements around the moved nodes only, and leaves the locator equal, array for array
+    and answer for answer, to one built afresh; the caller's nodes array is not written."""
+    rng = np.random.default_rng(7)
+    nodes = phantom.nodes.copy()
+    before = nodes.copy()
+    loc = PointLocator(nodes, phantom.tets, lazy=lazy)
+    interior = np.flatnonzero(
+        np.all((nodes > nodes.min(axis=0) + 1.0) & (nodes < nodes.max(axis=0) - 1.0), axis=1)
+    )
+    pts = rng.uniform(nodes.min(axis=0) - 2.0, nodes.max(axis=0) + 2.0, (30, 3))
+    loc.locate_nearest(pts)  # inverses and reach in use before the move
+    moved = nodes.copy()
+    for node in rng.choice(interior, 3, replace=False):  # one at a time, as relocations do
+        moved[node] += rng.uniform(-0.8, 0.8, 3)
+        loc.move_nodes([node], moved[node][None, :])
+    np.testing.assert_array_equal(nodes, before)
+    fresh = PointLocator(moved, phantom.tets, lazy=lazy)
+    np.testing.assert_array_equal(loc.nodes, fresh.nodes)
+    np.testing.assert_array_equal(loc._centroids, fresh._centroids)
+    np.testing.assert_array_equal(loc._origin, fresh._origin)
+    assert loc._reach == fresh._reach
+    if not lazy:
+        np.testing.assert_array_equal(loc._inv, fresh._inv)
+    for a, b in zip(loc.locate_nearest(pts), fresh.locate_nearest(pts), strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(loc._inv[loc._have], fresh._inv[loc._have])

@@ -334,7 +334,10 @@ class _Insertion(RunState):
         self.boundary = boundary
         self.cache: tuple[Array, Any] | None = None  # (f_int, tangent) assembled at self.u
         self.last_quality: float | None = None  # min dihedral angle around the last relocation
-        self.reference_locator: PointLocator | None = None  # of X, until a node moves
+        self.reference_locator: PointLocator | None = None  # of X (moved with its nodes)
+        # a reference element next to the last node relocated onto the tip: where the tip's
+        # next look-up walks from (None: searched for)
+        self.tip_seed: int | None = None
 
     # ------------------------------------------------------------------ helpers
     def needle_nodes(self) -> NDArray[np.int64]:
@@ -349,7 +352,7 @@ class _Insertion(RunState):
 
     def relocate(self, point: Array, eligible: NDArray[np.bool_], radius: float) -> int | None:
         self.last_quality = None
-        if self.reference_locator is None:  # built again after every relocation
+        if self.reference_locator is None:
             self.reference_locator = PointLocator(self.X.copy(), self.tets)
         reloc = relocate_to_point(
             self.X,
@@ -361,16 +364,19 @@ class _Insertion(RunState):
             radius,
             min_dihedral_deg=self.settings.min_dihedral_deg,
             locator=self.reference_locator,
+            seed=self.tip_seed,
         )
         if reloc is None:
             return None
         k = reloc.node
-        self.reference_locator = None
+        offsets, elements = self.incidence
+        self.tip_seed = int(elements[offsets[k]])
+        self.reference_locator.move_nodes([k], reloc.reference_position[None, :])
         self.last_quality = reloc.min_dihedral_deg
         current = self.targets.positions(self.X + self.u, self.tets)
         self.X[k] = reloc.reference_position
         self.u[k] = point - reloc.reference_position
-        self.asm.set_reference(self.X)
+        self.asm.set_reference(self.X, elements[offsets[k] : offsets[k + 1]])
         self.cache = None
         # Targets keep their current positions: they are re-located in the deformed mesh, and
         # their reference coordinates follow from the same barycentric coordinates.

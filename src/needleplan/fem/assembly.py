@@ -114,10 +114,21 @@ class Assembler:
         self._build_pattern()
 
     # ------------------------------------------------------------------ set-up
-    def set_reference(self, nodes: Array) -> None:
-        """Set (or move) the reference coordinates (n, 3) mm; the pattern is unchanged."""
+    def set_reference(self, nodes: Array, elements: NDArray[np.int64] | None = None) -> None:
+        """Set (or move) the reference coordinates (n, 3) mm; the pattern is unchanged.
+
+        ``elements``: the only elements whose nodes moved (those of a relocated node, say):
+        their shape gradients and volumes are computed again, the others' kept (the same
+        values as computing all, for a fraction of the cost).
+        """
         self.reference_nodes = np.array(nodes, dtype=np.float64)
-        self.G, self.V = shape_gradients(self.reference_nodes, self.tets)
+        if elements is None or not hasattr(self, "G"):
+            self.G, self.V = shape_gradients(self.reference_nodes, self.tets)
+        else:
+            el = np.asarray(elements, dtype=np.int64).reshape(-1)
+            G, V = self.G.copy(), self.V.copy()  # new arrays: earlier holders keep theirs
+            G[el], V[el] = shape_gradients(self.reference_nodes, self.tets[el])
+            self.G, self.V = G, V
         self._by_component: ComponentMajor | None = None  # built on first use
         # Size of the nodal forces that a unit strain produces: the round-off floor of residuals.
         w = ((self.lam + 2 * self.mu) * self.V)[:, None, None] * np.abs(self.G)

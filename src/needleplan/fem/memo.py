@@ -58,7 +58,10 @@ class LastEvaluation:
             return self._f.copy()
         return self.base.internal_force(u)
 
-    def set_reference(self, nodes: Array) -> None:
+    def set_reference(self, nodes: Array, elements: NDArray[np.int64] | None = None) -> None:
         """Move the reference configuration (forgets the last evaluation)."""
         self._u = self._f = self._K = None
-        self.base.set_reference(nodes)
+        if elements is None:  # (a base may take the nodes only)
+            self.base.set_reference(nodes)
+        else:
+            self.base.set_reference(nodes, elements)

@@ -94,9 +94,9 @@ class NodalVolumeAssembler(Assembler):
         self._build_b_pattern()
         self._group_volumes()
 
-    def set_reference(self, nodes: Array) -> None:
-        """Set (or move) the reference coordinates (n, 3) mm."""
-        super().set_reference(nodes)
+    def set_reference(self, nodes: Array, elements: NDArray[np.int64] | None = None) -> None:
+        """Set (or move) the reference coordinates (n, 3) mm (``elements``: as the base's)."""
+        super().set_reference(nodes, elements)
         if hasattr(self, "corner_group"):
             self._group_volumes()
 

@@ -191,6 +191,7 @@ class PointLocator:
         if tets_a.ndim != 2 or tets_a.shape[1] != 4 or tets_a.shape[0] == 0:
             raise InputError(f"tets must have shape (m, 4) with m > 0, got {tets_a.shape}")
         self.nodes = nodes_a
+        self._owns_nodes = False  # nodes_a may be the caller's array: copied before a move
         self.tets = tets_a
         self.k = max(1, int(k))
         x = nodes_a[tets_a]
@@ -207,6 +208,33 @@ class PointLocator:
         self._neighbours_value: NDArray[np.int64] | None = None
         self._all_inverses = not lazy  # every element's inverse computed
         self._tree_value: cKDTree | None = None if lazy else cKDTree(self._centroids)
+
+    def move_nodes(self, nodes: ArrayLike, positions: ArrayLike) -> None:
+        """Move ``nodes`` (k,) to ``positions`` (k, 3) mm, updating only what they touch.
+
+        The elements around the nodes get their centroids and inverses again, the reach and
+        the centroid tree are rebuilt: the locator is then the one built afresh for the moved
+        mesh, value for value, for the cost of the few elements (the paper's mesh adaptation
+        moves one node per relocation; a fresh locator inverts every element). The nodes
+        array is the locator's own copy (the caller's is not written).
+        """
+        idx = np.asarray(nodes, dtype=np.int64).reshape(-1)
+        pos = np.asarray(positions, dtype=np.float64).reshape(idx.size, 3)
+        if not self._owns_nodes:
+            self.nodes = self.nodes.copy()
+            self._owns_nodes = True
+        self.nodes[idx] = pos
+        touched = np.flatnonzero(np.isin(self.tets, idx).any(axis=1))
+        x = self.nodes[self.tets[touched]]
+        self._centroids[touched] = x.mean(axis=1)
+        self._origin[touched] = x[:, 0, :]
+        if self._all_inverses:
+            self._inv[touched] = _inverse_edge_matrices(self.nodes, self.tets[touched])
+        else:
+            self._have[touched] = False
+        self._reach_value = None
+        if self._tree_value is not None:
+            self._tree_value = cKDTree(self._centroids)
 
     @property
     def _reach(self) -> float:

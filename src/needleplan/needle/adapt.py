@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 from needleplan.mesh.locate import PointLocator
 from needleplan.mesh.quality import min_dihedral_angle
@@ -38,6 +37,19 @@ def incident_elements(offsets: NDArray[np.int64], elements: NDArray[np.int64], n
     return elements[offsets[node] : offsets[node + 1]]
 
 
+def nearest_within(
+    points: Array, centre: Array, k: int, radius: float
+) -> tuple[Array, NDArray[np.int64]]:
+    """Distances (c,) mm and indices (c,) of the at most k ``points`` (n, 3) nearest ``centre``.
+
+    Only points within ``radius`` mm count; nearest first, ties by index.
+    """
+    d = np.sqrt(((points - centre) ** 2).sum(axis=1))
+    near = np.flatnonzero(d <= radius)
+    order = np.lexsort((near, d[near]))[:k]
+    return d[near[order]], near[order]
+
+
 def relocate_to_point(
     reference_nodes: Array,
     displacement: Array,
@@ -50,6 +62,7 @@ def relocate_to_point(
     min_dihedral_deg: float = 5.0,
     max_candidates: int = 16,
     locator: PointLocator | None = None,
+    seed: int | None = None,
 ) -> Relocation | None:
     """Choose a node to relocate onto the deformed ``point`` (3,) mm, or None.
 
@@ -65,20 +78,25 @@ def relocate_to_point(
     locator : a :class:`PointLocator` of ``reference_nodes`` and ``tets`` (built when not given;
         callers keep one while the reference nodes do not move): the point is found through it
         (:meth:`PointLocator.locate_displaced`)
+    seed : a reference element near the point's reference position (the last tip's, say): the
+        look-up walks from it instead of searching (the same element, or on a shared face its
+        neighbour: the same point)
+
+    The candidates are the ``max_candidates`` nodes nearest the point in the deformed mesh
+    within ``radius``, nearest first (ties by node number): found by comparing distances to
+    every node, which costs less than building a k-d tree of them at every step.
     """
     x = reference_nodes + displacement
     if locator is None:
         locator = PointLocator(reference_nodes, tets)
-    elem, bary, inside = locator.locate_displaced(displacement, point[None, :], tol=1e-9)
+    seeds = None if seed is None else np.array([seed])
+    elem, bary, inside = locator.locate_displaced(
+        displacement, point[None, :], tol=1e-9, seeds=seeds
+    )
     if not inside[0]:
         return None
     ref_point = bary[0] @ reference_nodes[tets[elem[0]]]
-    tree = cKDTree(x)
-    k = min(max_candidates, x.shape[0])
-    dist, cand = tree.query(point, k=k, distance_upper_bound=radius)
-    dist, cand = np.atleast_1d(dist), np.atleast_1d(cand)
-    keep = np.isfinite(dist)
-    dist, cand = dist[keep], cand[keep]
+    dist, cand = nearest_within(x, point, max_candidates, radius)
     keep = eligible[cand]
     offsets, elements = incidence
     for node, dist_c in zip(cand[keep], dist[keep], strict=True):
