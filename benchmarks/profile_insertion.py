@@ -3,6 +3,11 @@
 ``python benchmarks/profile_insertion.py [--set mesh.preset=paper] [--out FILE]``
 prints the top functions by own time and by cumulative time, after one warm-up run, and (with
 Pardiso) how many factorizations of the profiled insertion needed a symbolic analysis.
+
+With Pardiso it first times ``--repeats`` insertions without the profiler, with only
+Pardiso's calls timed (``_Handle.call``: analyses and factorizations, solves), and prints the
+share of the wall time spent outside factorizations and solves (the issue's goal: <= 30 %),
+the median of the runs: cProfile's own cost per Python call inflates that share.
 """
 
 from __future__ import annotations
@@ -28,13 +33,17 @@ def main() -> None:
     parser.add_argument("--no-warmup", action="store_true")
     parser.add_argument("--top", type=int, default=30)
     parser.add_argument("--out", type=Path)
+    parser.add_argument("--repeats", type=int, default=5, help="timed runs for the share")
     args = parser.parse_args()
     sc = load_scenario(None, args.overrides)
     solver = get_linear_solver(sc.simulation.linear_solver)
     solver = solver.chosen() if isinstance(solver, AutoSolver) else solver
+    share = ""
     with threadpool_limits(limits=1):
         if not args.no_warmup:
             needleplan.simulate(sc)
+        if isinstance(solver, PardisoSolver) and args.repeats > 0:
+            share = _outside_share(sc, args.repeats)
         counts = [getattr(solver, k, 0) for k in ("factorizations", "analyses")]
         prof = cProfile.Profile()
         t0 = time.perf_counter()
@@ -43,6 +52,7 @@ def main() -> None:
         prof.disable()
         wall = time.perf_counter() - t0
     buf = io.StringIO()
+    buf.write(share)
     buf.write(
         f"overrides {args.overrides}: {wall:.2f} s under cProfile, "
         f"{res.newton_iterations} Newton iterations\n"
@@ -57,6 +67,42 @@ def main() -> None:
     if args.out:
         args.out.write_text(text)
     print(text)
+
+
+def _outside_share(sc, repeats: int) -> str:
+    """Wall time, Pardiso's time (factor, solve) and the share outside, median of the runs."""
+    from needleplan.fem import pardiso
+
+    spent = {"factor": 0.0, "solve": 0.0}
+    call = pardiso._Handle.call
+
+    def timed(self, phase, matrix, b=None):
+        t = time.perf_counter()
+        try:
+            return call(self, phase, matrix, b)
+        finally:
+            spent["solve" if phase == 33 else "factor"] += time.perf_counter() - t
+
+    rows = []
+    pardiso._Handle.call = timed
+    try:
+        for _ in range(repeats):
+            spent.update(factor=0.0, solve=0.0)
+            t0 = time.perf_counter()
+            needleplan.simulate(sc)
+            wall = time.perf_counter() - t0
+            rows.append((wall, spent["factor"], spent["solve"]))
+    finally:
+        pardiso._Handle.call = call
+    rows.sort(key=lambda r: (r[0] - r[1] - r[2]) / r[0])
+    wall, fac, sol = rows[len(rows) // 2]
+    out = 1.0 - (fac + sol) / wall
+    each = ", ".join(f"{100 * (1 - (f + s) / w):.1f}" for w, f, s in rows)
+    return (
+        f"without the profiler ({repeats} runs, Pardiso's calls timed): median share outside "
+        f"factorizations and solves {100 * out:.1f} % (runs: {each} %); that run: {wall:.3f} s, "
+        f"factorizations {fac:.3f} s, solves {sol:.3f} s\n"
+    )
 
 
 if __name__ == "__main__":
