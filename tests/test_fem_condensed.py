@@ -284,3 +284,20 @@ def test_tangents_do_not_refer_to_themselves():
     finally:
         if enabled:
             gc.enable()
+
+
+def test_a_block_of_the_condensed_matrix_is_that_of_the_assembled_one(block, rng):
+    """``CondensedParts.block`` for few columns (the free rows' block of the prescribed
+    columns), few rows, and an empty side, against slicing the assembled tangent."""
+    _, asm = block
+    _, K = deformed_tangent(asm)
+    parts = condensed_parts(K)
+    dense = K.toarray()
+    n = asm.n_dofs
+    few = np.sort(rng.choice(n, 7, replace=False))
+    many = np.setdiff1d(np.arange(n), few)
+    scale = abs(dense).max()
+    for rows, cols in ((many, few), (few, many), (few, few), (many, few[:0])):
+        got = parts.block(rows, cols)
+        assert sp.isspmatrix_csr(got) and got.shape == (rows.size, cols.size)
+        np.testing.assert_allclose(got.toarray(), dense[np.ix_(rows, cols)], atol=1e-13 * scale)

@@ -565,7 +565,7 @@ class PatternMemory:
         if ref is None:
             return None
         got = self._upper.get(shape)
-        if got is None or got[0].shape != shape:
+        if got is None:
             from needleplan.fem.pinned import upper_pattern
 
             U = upper_pattern(ref)
@@ -735,7 +735,7 @@ def factorize_free(
         g = parts.weights.size
         free_mixed = np.r_[free, n + np.arange(g)]
         inner = _factorize_pinned_upper(
-            s, parts.local, parts.C.T.tocsr(), -1.0 / parts.weights, free_mixed, single, memory
+            s, parts.local, parts.C, -1.0 / parts.weights, free_mixed, single, memory
         )
         if inner is None:
             inner = _factorize_block(s, parts.mixed_matrix(), free_mixed, single, memory)
@@ -748,13 +748,13 @@ def factorize_free(
 def _factorize_pinned_upper(
     s: LinearSolver,
     leading: sp.csr_matrix,
-    coupling: sp.csr_matrix | None,
+    C: sp.csr_matrix | None,
     trailing: Array | None,
     free: NDArray[np.int64],
     single: bool,
     memory: PatternMemory | None,
 ) -> Solve | None:
-    """The pinned block of ``[[leading, coupling], [coupling^T, diag(trailing)]]``, factored.
+    """The pinned block of ``[[leading, C^T], [C, diag(trailing)]]``, factored (C: (g, n)).
 
     Its upper triangle is built in one compiled pass (:mod:`needleplan.fem.pinned`), for a
     solver that takes :class:`~needleplan.fem.pinned.SymmetricUpper` matrices (Pardiso); the
@@ -768,13 +768,14 @@ def _factorize_pinned_upper(
 
     if not pinned.available():
         return None
-    n_all = leading.shape[0] + (0 if coupling is None else coupling.shape[1])
+    n_all = leading.shape[0] + (0 if C is None else C.shape[0])
     keep = np.flatnonzero(memory.free_so_far(n_all, free))
     ref = memory.upper_reference((keep.size, keep.size))
     if ref is None or not pinned.symmetric_by_probe(leading):
         return None
     upper, key = ref
     inner_free = np.searchsorted(keep, free)
+    coupling = None if C is None else C.T.tocsr()
     values = pinned.pinned_upper_values(leading, coupling, trailing, keep, inner_free, upper)
     if values is None:
         return None
