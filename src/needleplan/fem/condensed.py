@@ -85,9 +85,9 @@ class CondensedParts:
 
         ``K`` is symmetric (``local`` is: a tangent, its springs and frames), so the block is
         made from the rows of the shorter index set (the transpose of ``K[cols][:, rows]`` for
-        few ``cols``): a few rows of ``local`` and of the coupling, instead of the whole
-        coupling's columns (on the band mesh 3.8 -> 0.5 ms for the free rows' block of the
-        supports' columns).
+        few ``cols``): a few rows of ``local`` and of the coupling of the groups that reach
+        them (on the band mesh, the free rows' block of the supports' 726 columns: 2.9 ms
+        against 3.2 ms through the columns; captured matrix, 20 runs each).
         """
         rows = np.asarray(rows, dtype=np.int64)
         cols = np.asarray(cols, dtype=np.int64)
@@ -96,8 +96,15 @@ class CondensedParts:
         return self._rows(rows, cols)
 
     def _rows(self, rows: NDArray[np.int64], cols: NDArray[np.int64]) -> sp.csr_matrix:
-        """``K[rows][:, cols]`` through the rows of ``K``: ``local``'s and the coupling's."""
-        coupling = self.C[:, rows].T @ (sp.diags(self.weights) @ self.C)  # (rows, n)
+        """``K[rows][:, cols]`` through the rows of ``K``: ``local``'s and the coupling's.
+
+        Only the groups that reach ``rows`` enter the coupling's product (the others add
+        nothing to these rows).
+        """
+        Cr = sp.csr_matrix(self.C[:, rows])
+        touched = np.flatnonzero(np.diff(Cr.indptr))
+        Ct = sp.csr_matrix(self.C[touched])
+        coupling = Cr[touched].T @ (sp.diags(self.weights[touched]) @ Ct)  # (rows, n)
         return sp.csr_matrix((self.local[rows] + coupling)[:, cols])
 
     def matvec(self, x: Array) -> Array:
