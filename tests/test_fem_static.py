@@ -308,3 +308,36 @@ def test_local_components_of_vectors_and_matrices_match_the_transformation():
         c.local_matrix(odd).toarray(), T.T @ odd.toarray() @ T, atol=1e-12 * np.abs(dense).max()
     )
     assert not NodalConstraints.fixed([1, 2]).rotated and c.rotated
+
+
+def test_joined_constraints_are_the_constructors_set_and_refuse_what_it_refuses():
+    """``joined`` (a needle step adds its nodes to the supports') gives the set the
+    constructor builds from the concatenated arrays, turned frames included, and the same
+    errors: a node in both sets, a frame that is not orthonormal, a non-finite value."""
+    rng = np.random.default_rng(3)
+    supports = NodalConstraints.fixed(np.arange(10))
+    Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    nodes = np.array([12, 15, 11])
+    frames = np.stack([Q, np.eye(3), Q])
+    mask = np.array([[False, True, True], [True, True, True], [True, False, True]])
+    values = rng.normal(size=(3, 3))
+    got = supports.joined(nodes, frames, mask, values)
+    want = NodalConstraints(
+        np.r_[supports.nodes, nodes],
+        np.concatenate([supports.frames, frames]),
+        np.concatenate([supports.prescribed, mask]),
+        np.concatenate([supports.values, values]),
+    )
+    for name in ("nodes", "frames", "prescribed", "values"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+        assert not getattr(got, name).flags.writeable
+    for a, b in zip(got._turned, want._turned, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert got.rotated and not supports.rotated
+    np.testing.assert_array_equal(got.prescribed_dofs(), want.prescribed_dofs())
+    with pytest.raises(ValueError, match="more than once"):
+        supports.joined([3], np.eye(3), [True, True, True], np.zeros(3))
+    with pytest.raises(ValueError, match="orthonormal"):
+        supports.joined([20], 2.0 * np.eye(3), [True, True, True], np.zeros(3))
+    with pytest.raises(ValueError, match="finite"):
+        supports.joined([20], np.eye(3), [True, True, True], [np.nan, 0.0, 0.0])

@@ -398,14 +398,8 @@ class _Insertion(RunState):
         if np.any(slip):
             lengths = friction_lengths(self.axial_positions(nodes, self.u), depth, self.cap)
             forces[nodes[slip]] = (self.law.kinetic_N_per_mm * lengths[slip])[:, None] * self.v
-        sup = self.supports  # and the needle's, in one set (one validation)
-        both = NodalConstraints(
-            np.concatenate([sup.nodes, nodes]),
-            np.concatenate([sup.frames, frames]),
-            np.concatenate([sup.prescribed, mask]),
-            np.concatenate([sup.values, values]),
-        )
-        return both, forces
+        # the supports' and the needle's in one set (only the needle's part validated)
+        return self.supports.joined(nodes, frames, mask, values), forces
 
     # ------------------------------------------------------------------ phases
     def enter(self) -> None:

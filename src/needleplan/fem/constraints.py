@@ -105,6 +105,27 @@ class NodalConstraints:
             np.concatenate([p.values for p in parts]),
         )
 
+    def joined(
+        self, nodes: ArrayLike, frames: ArrayLike, prescribed: ArrayLike, values: ArrayLike
+    ) -> NodalConstraints:
+        """The union of this set and constraints on other ``nodes`` (as the constructor's).
+
+        The same set as the constructor gives for the concatenated arrays (the same errors for
+        the new part, and for a node in both), with only the new part validated: a needle step
+        joins its few nodes to the supports' many at every pass.
+        """
+        new = NodalConstraints(nodes, frames, prescribed, values)
+        if np.intersect1d(self.nodes, new.nodes, assume_unique=True).size:
+            raise ValueError("a node appears more than once in the constraints")
+        out = object.__new__(NodalConstraints)
+        for name in ("nodes", "frames", "prescribed", "values"):
+            arr = np.concatenate([getattr(self, name), getattr(new, name)])
+            arr.setflags(write=False)
+            object.__setattr__(out, name, arr)
+        pairs = zip(self._turned, new._turned, strict=True)
+        object.__setattr__(out, "_turned", tuple(np.concatenate([a, b]) for a, b in pairs))
+        return out
+
     @property
     def rotated(self) -> bool:
         """True if any frame differs from the global axes (by more than 1e-12)."""
