@@ -1,5 +1,7 @@
 """The one-pass pinned upper triangle (needleplan.fem.pinned) against the scipy path."""
 
+import gc
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -169,3 +171,43 @@ def test_factorize_free_takes_the_one_pass_route_after_the_first_and_solves_the_
     for _ in range(2):
         factorize_free(Spy("rcm"), L, free, memory=other)(b)
     assert spy == ["csr_matrix", "csr_matrix"]
+
+
+@needs_pardiso
+@pytest.mark.parametrize("single", [False, True], ids=["double", "single"])
+def test_pardiso_takes_a_symmetric_upper_matrix_as_the_whole_one(rng, single):
+    """Pardiso factors a ``SymmetricUpper`` as it factors the whole matrix: the same
+    solution and inertia (also for swap blocks, whose pivots need the 2x2 fallback), the same
+    analysis handle for the same pattern, and the same refusal of a singular matrix; a
+    solver that does not take the upper triangle gets the whole matrix back from it."""
+    from needleplan.errors import SolverError
+
+    m = 40
+    swap = sp.block_diag([sp.csr_matrix([[0.0, 1.0], [1.0, 0.0]])] * m, format="csr")
+    swap = (swap + 0.0 * sp.eye(2 * m)).tocsr()  # every diagonal stored
+    L, _, _ = _mixed_parts(rng, n=2 * m, g=1)
+    tol = 1e-5 if single else 1e-10
+    for A in (L, swap, (swap + sp.diags(np.full(2 * m, 3.0))).tocsr()):
+        U = _upper_triangle(A)
+        U = sp.csr_matrix(
+            (U.data, U.indices.astype(np.int32), U.indptr.astype(np.int32)), shape=U.shape
+        )
+        solver = PardisoSolver(threads=1)
+        b = rng.standard_normal(A.shape[0])
+        whole = solver.factorize(A, single=single)
+        x_whole, neg = whole(b), whole.negative_eigenvalues
+        del whole  # its handle (and analysis) goes back to the solver
+        gc.collect()
+        upper = solver.factorize(pinned.SymmetricUpper(U, pattern_key(U)), single=single)
+        assert solver.analyses == 1  # one pattern, one key: the same analysis
+        assert upper.negative_eigenvalues == neg
+        assert neg == int(np.sum(np.linalg.eigvalsh(A.toarray()) < 0))
+        for x in (x_whole, upper(b)):
+            assert np.linalg.norm(A @ x - b) <= tol * np.linalg.norm(b)
+        general = ScipySolver("rcm").factorize(pinned.SymmetricUpper(U, pattern_key(U)).full())
+        np.testing.assert_allclose(general(b), np.linalg.solve(A.toarray(), b), atol=1e-9)
+    singular = swap.tolil()
+    singular[0, 1] = singular[1, 0] = 0.0
+    U = _upper_triangle(singular.tocsr())
+    with pytest.raises(SolverError, match="singular"):
+        PardisoSolver(threads=1).factorize(pinned.SymmetricUpper(U, pattern_key(U)))
