@@ -14,7 +14,8 @@ from needleplan.fem.linsolve import (
     pattern_key,
     pinned_matrix,
 )
-from needleplan.fem.pardiso import PardisoSolver, _upper_triangle, pardiso_available
+from needleplan.fem.pardiso import PardisoSolver, pardiso_available
+from needleplan.fem.pinned import upper_triangle as _upper_triangle
 
 needs_numba = pytest.mark.skipif(not pinned.available(), reason="numba not installed")
 needs_pardiso = pytest.mark.skipif(not pardiso_available(), reason="pypardiso not installed")

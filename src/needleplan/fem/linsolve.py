@@ -39,6 +39,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from needleplan.errors import SolverError
+from needleplan.fem import pinned
 from needleplan.fem.condensed import CondensedParts
 
 Array = NDArray[np.float64]
@@ -566,9 +567,7 @@ class PatternMemory:
             return None
         got = self._upper.get(shape)
         if got is None:
-            from needleplan.fem.pinned import upper_pattern
-
-            U = upper_pattern(ref)
+            U = pinned.upper_pattern(ref)
             got = (U, pattern_key(U))
             self._upper[shape] = got
         return got
@@ -764,8 +763,6 @@ def _factorize_pinned_upper(
     """
     if memory is None or not takes_symmetric_upper(s) or not reuses_patterns(s):
         return None
-    from needleplan.fem import pinned
-
     if not pinned.available():
         return None
     n_all = leading.shape[0] + (0 if C is None else C.shape[0])

@@ -41,7 +41,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from needleplan.fem.linsolve import Factor, pattern_key, singular_error
-from needleplan.fem.pinned import SymmetricUpper
+from needleplan.fem.pinned import SymmetricUpper, symmetric_by_probe, upper_triangle
 
 Array = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -235,40 +235,6 @@ class _Handle:
         self.matrix = None
 
 
-def _upper_triangle(A: sp.csr_matrix) -> sp.csr_matrix:
-    """The upper triangle of A (CSR, sorted indices), every diagonal entry stored (maybe 0)."""
-    n = A.shape[0]
-    rows = np.repeat(np.arange(n), np.diff(A.indptr))
-    keep = A.indices >= rows
-    counts = np.bincount(rows[keep], minlength=n)
-    U = sp.csr_matrix((A.data[keep], A.indices[keep], np.r_[0, np.cumsum(counts)]), shape=A.shape)
-    starts = U.indptr[:-1]
-    has_diag = (counts > 0) & (U.indices[np.minimum(starts, max(U.nnz - 1, 0))] == np.arange(n))
-    if np.all(has_diag):
-        return U
-    # Symmetric types need every diagonal entry stored, even a zero one.
-    missing = np.flatnonzero(~has_diag)
-    coo = U.tocoo()
-    U = sp.csr_matrix(
-        (
-            np.r_[coo.data, np.zeros(missing.size)],
-            (np.r_[coo.row, missing], np.r_[coo.col, missing]),
-        ),
-        shape=A.shape,
-    )
-    U.sort_indices()
-    return U
-
-
-def _is_symmetric(A: sp.csr_matrix, rng: np.random.Generator) -> bool:
-    """Random-probe test of A = A^T to round-off: y.(A x) against x.(A y)."""
-    n = A.shape[0]
-    x, y = rng.standard_normal(n), rng.standard_normal(n)
-    Ax, Ay = A @ x, A @ y
-    scale = float(np.linalg.norm(Ax) * np.linalg.norm(y) + np.linalg.norm(Ay) * np.linalg.norm(x))
-    return abs(float(y @ Ax) - float(x @ Ay)) <= 1e-12 * scale + 1e-300
-
-
 class PardisoSolver:
     """MKL Pardiso (see the module docstring); needs ``pip install 'needleplan[fast]'``.
 
@@ -323,7 +289,6 @@ class PardisoSolver:
         self.threaded_from_dofs = int(threaded_from_dofs)
         self._idle: list[_Handle] = []
         self._lock = threading.Lock()
-        self._rng = np.random.default_rng(12345)
         self.analyses = 0  # symbolic analyses done by this object
         self.factorizations = 0
 
@@ -426,12 +391,12 @@ class PardisoSolver:
             raise ValueError(f"the matrix must be square, got shape {A.shape}")
         if not np.all(np.isfinite(A.data)):
             raise singular_error(" (non-finite entries)")
-        mtype = -2 if self.symmetric and _is_symmetric(A, self._rng) else 11
+        mtype = -2 if self.symmetric and symmetric_by_probe(A) else 11
         if not A.has_sorted_indices:
             A = A.copy()
             A.sort_indices()
         if mtype == -2:
-            A = _upper_triangle(A)
+            A = upper_triangle(A)
         elif np.any(np.diff(A.indptr) == 0):
             raise singular_error(" (an empty row)")
         A.indptr = A.indptr.astype(np.int32, copy=False)

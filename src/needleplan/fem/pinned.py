@@ -30,7 +30,13 @@ from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
 
-__all__ = ["SymmetricUpper", "pinned_upper_values", "symmetric_by_probe", "upper_pattern"]
+__all__ = [
+    "SymmetricUpper",
+    "pinned_upper_values",
+    "symmetric_by_probe",
+    "upper_pattern",
+    "upper_triangle",
+]
 
 _KERNEL: Any = None
 _TRIED = False
@@ -62,18 +68,38 @@ class SymmetricUpper:
         return (U + U.T - sp.diags(U.diagonal())).tocsr()
 
 
-def upper_pattern(R: sp.csr_matrix) -> sp.csr_matrix:
-    """The upper triangle of ``R``'s pattern with every diagonal entry (zeros, int32 indices)."""
-    n = R.shape[0]
-    P = sp.csr_matrix((np.ones(R.nnz), R.indices, R.indptr), shape=R.shape)
-    U = sp.triu(P + sp.identity(n, format="csr"), format="csr")
-    U.sort_indices()
-    return sp.csr_matrix(
+def upper_triangle(A: sp.csr_matrix) -> sp.csr_matrix:
+    """The upper triangle of A (CSR, sorted indices), every diagonal entry stored (maybe 0)."""
+    n = A.shape[0]
+    rows = np.repeat(np.arange(n), np.diff(A.indptr))
+    keep = A.indices >= rows
+    counts = np.bincount(rows[keep], minlength=n)
+    U = sp.csr_matrix((A.data[keep], A.indices[keep], np.r_[0, np.cumsum(counts)]), shape=A.shape)
+    starts = U.indptr[:-1]
+    has_diag = (counts > 0) & (U.indices[np.minimum(starts, max(U.nnz - 1, 0))] == np.arange(n))
+    if np.all(has_diag):
+        return U
+    # Symmetric types need every diagonal entry stored, even a zero one.
+    missing = np.flatnonzero(~has_diag)
+    coo = U.tocoo()
+    U = sp.csr_matrix(
         (
-            np.zeros(U.nnz),
-            U.indices.astype(np.int32, copy=False),
-            U.indptr.astype(np.int32, copy=False),
+            np.r_[coo.data, np.zeros(missing.size)],
+            (np.r_[coo.row, missing], np.r_[coo.col, missing]),
         ),
+        shape=A.shape,
+    )
+    U.sort_indices()
+    return U
+
+
+def upper_pattern(R: sp.csr_matrix) -> sp.csr_matrix:
+    """:func:`upper_triangle` of ``R``'s pattern, with zeros and int32 indices."""
+    P = sp.csr_matrix((np.zeros(R.nnz), R.indices, R.indptr), shape=R.shape)
+    P.sort_indices()
+    U = upper_triangle(P)
+    return sp.csr_matrix(
+        (U.data, U.indices.astype(np.int32, copy=False), U.indptr.astype(np.int32, copy=False)),
         shape=R.shape,
     )
 
@@ -93,6 +119,23 @@ def symmetric_by_probe(A: sp.csr_matrix) -> bool:
 
 def _compile() -> Any:
     import numba
+
+    @numba.njit(cache=True, nogil=True, inline="always")
+    def add_row(indptr, indices, data, r, offset, i, new, pinned, p, end, U_indices, out):
+        """Add row r's kept upper entries (columns ``new[offset + c]``) into row i of U.
+
+        Returns where the walk along U's row stopped, or -1 for an entry outside U.
+        """
+        for q in range(indptr[r], indptr[r + 1]):
+            j = new[offset + indices[q]]
+            if j < i or pinned[j]:
+                continue
+            while p < end and U_indices[p] < j:
+                p += 1
+            if p == end or U_indices[p] != j:
+                return -1
+            out[p] += data[q]
+        return p
 
     @numba.njit(cache=True, nogil=True)
     def fill(
@@ -115,24 +158,14 @@ def _compile() -> Any:
                     return False
                 out[p] += trailing[r - n_lead]
                 continue
-            for q in range(L_indptr[r], L_indptr[r + 1]):
-                j = new[L_indices[q]]
-                if j < i or pinned[j]:
-                    continue
-                while p < end and U_indices[p] < j:
-                    p += 1
-                if p == end or U_indices[p] != j:
-                    return False
-                out[p] += L_data[q]
-            for q in range(T_indptr[r], T_indptr[r + 1]):
-                j = new[n_lead + T_indices[q]]
-                if j < i or pinned[j]:
-                    continue
-                while p < end and U_indices[p] < j:
-                    p += 1
-                if p == end or U_indices[p] != j:
-                    return False
-                out[p] += T_data[q]
+            # the row of L, then that of T (its columns follow L's in the block)
+            p = add_row(L_indptr, L_indices, L_data, r, 0, i, new, pinned, p, end, U_indices, out)
+            if p >= 0:
+                p = add_row(
+                    T_indptr, T_indices, T_data, r, n_lead, i, new, pinned, p, end, U_indices, out
+                )
+            if p < 0:
+                return False
         return True
 
     return fill
