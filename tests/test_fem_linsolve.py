@@ -269,6 +269,28 @@ def test_missing_pypardiso_gives_a_clear_message(monkeypatch):
     assert linsolve.linear_solver_names() == sorted(linsolve._REGISTRY)
 
 
+@needs_pardiso
+def test_mkl_runtime_is_the_one_pypardiso_finds_without_its_search():
+    """The library loaded is the file pypardiso's own search picks, and a process that loads
+    it has not imported pypardiso (whose import alone searched site-packages recursively)."""
+    import os
+    import subprocess
+    import sys
+
+    import pypardiso
+
+    ours = os.path.realpath(pardiso_mod._mkl_runtime()._name)
+    theirs = os.path.realpath(pypardiso.PyPardisoSolver().libmkl._name)
+    assert ours == theirs
+    script = (
+        "import sys; from needleplan.fem.pardiso import pardiso_available; "
+        "assert pardiso_available(); print('pypardiso' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
+
+
 @pytest.mark.parametrize(
     "solver",
     [ScipySolver("rcm"), "scipy", pytest.param("pardiso", marks=needs_pardiso), "dense"],

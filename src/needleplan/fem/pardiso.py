@@ -1,8 +1,9 @@
 """MKL Pardiso as a :class:`~needleplan.fem.linsolve.LinearSolver` (optional: ``needleplan[fast]``).
 
 The MKL runtime comes with the optional package ``pypardiso`` (BSD licence; MKL itself under
-Intel's Simplified Software Licence), which is used only to find and load ``mkl_rt`` once per
-process; the solver then drives Pardiso's phases itself:
+Intel's Simplified Software Licence); ``mkl_rt`` is loaded once per process from where that
+package's ``mkl`` dependency puts it (:func:`_mkl_runtime`, without importing pypardiso), and
+the solver drives Pardiso's phases itself:
 
 - matrix type ``-2`` (real symmetric indefinite, Bunch-Kaufman pivoting; only the upper triangle
   is passed): as fast as Cholesky on the positive definite tangents of stable states, and it
@@ -31,9 +32,15 @@ process; the solver then drives Pardiso's phases itself:
 from __future__ import annotations
 
 import ctypes
+import glob
+import importlib.util
 import logging
+import os
+import site
+import sys
 import threading
 import weakref
+from ctypes.util import find_library
 from typing import Any
 
 import numpy as np
@@ -51,15 +58,44 @@ _LIB_ERROR: str | None = None
 _LIB_LOCK = threading.Lock()
 
 
+def _mkl_runtime() -> ctypes.CDLL:
+    """``mkl_rt`` loaded: where pypardiso would find it, without importing pypardiso.
+
+    pypardiso is required (it brings MKL), but importing it costs about 0.5 s a process: at
+    import and again per solver it searches ``sys.prefix/lib*/**`` recursively (the whole of
+    site-packages) whenever ``mkl_rt`` is not on the loader's path, which is the case for the
+    ``mkl`` wheel. The wheel puts it directly in ``<prefix>/lib`` (``Library/bin`` on Windows):
+    after pypardiso's own ``PYPARDISO_MKL_RT`` that is looked at first (the environment's own
+    MKL before a system one), then the loader's path (``find_library``); pypardiso's search
+    remains the fallback.
+    """
+    if importlib.util.find_spec("pypardiso") is None:
+        raise ImportError("No module named 'pypardiso'")
+    named = os.environ.get("PYPARDISO_MKL_RT")
+    if named:
+        return ctypes.CDLL(named)
+    for base in (sys.prefix, site.USER_BASE or ""):
+        for folder in ("lib", "Lib", "Library/bin"):
+            for path in sorted(glob.glob(os.path.join(base, folder, "*mkl_rt*")), key=len):
+                try:
+                    return ctypes.CDLL(path)
+                except OSError:
+                    continue
+    named = find_library("mkl_rt")
+    if named:
+        return ctypes.CDLL(named)
+    import pypardiso
+
+    return pypardiso.PyPardisoSolver().libmkl
+
+
 def _load() -> Any:
     """The loaded ``mkl_rt`` library (found by pypardiso), with the prototypes set; cached."""
     global _LIB, _LIB_ERROR
     with _LIB_LOCK:
         if _LIB is None and _LIB_ERROR is None:
             try:
-                import pypardiso
-
-                lib = pypardiso.PyPardisoSolver().libmkl
+                lib = _mkl_runtime()
                 pt = ctypes.POINTER(ctypes.c_int64)
                 i32 = ctypes.POINTER(ctypes.c_int32)
                 lib.pardiso.argtypes = [
