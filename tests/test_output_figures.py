@@ -331,6 +331,53 @@ def test_iterations_projections_optional_keys_and_size(tmp_path, captured):
     assert h4 == h1 and w4 > 2 * w1  # one column per iteration
 
 
+@pytest.mark.parametrize("case", ["plan", "far", "one", "twelve"])
+def test_iterations_projections_layout_keeps_text_inside_and_apart(tmp_path, monkeypatch, case):
+    """The fixed margins hold every label: each panel with its ticks, labels and title lies
+    inside the figure, no two panels overlap, and the legend and the figure's title touch no
+    panel (wide tick labels far from the origin, a single column, twelve columns)."""
+    boxes = {}
+    original = figures._save
+
+    def spy(fig, path):
+        fig.canvas.draw()
+        r = fig.canvas.get_renderer()
+        boxes["fig"] = fig.bbox
+        boxes["axes"] = [ax.get_tightbbox(r) for ax in fig.axes]
+        boxes["legend"] = fig.legends[0].get_window_extent(r)
+        boxes["title"] = fig._suptitle.get_window_extent(r) if fig._suptitle else None
+        return original(fig, path)
+
+    monkeypatch.setattr(figures, "_save", spy)
+    initial = np.asarray(PLAN_TARGETS_INITIAL)
+    its = [dict(it) for it in PLAN_ITERATIONS]
+    if case == "far":
+        shift = np.array([1e5, 1e5, 1e5])
+        for it in its:
+            for k in ("insertion_point", "tip", "targets_final", "fitted_point"):
+                it[k] = np.asarray(it[k]) + shift
+        initial = initial + shift
+    elif case == "one":
+        its = its[:1]
+    elif case == "twelve":
+        its = (its * 4)[:12]
+    plot_iterations_projections(its, tmp_path / "p.png", initial, title="Set 1: views")
+    fig_box, axes = boxes["fig"], boxes["axes"]
+
+    def inside(b):
+        return b.x0 >= fig_box.x0 - 1 and b.y0 >= fig_box.y0 - 1 and (
+            b.x1 <= fig_box.x1 + 1 and b.y1 <= fig_box.y1 + 1
+        )
+
+    def apart(a, b):
+        return a.x1 <= b.x0 + 1 or b.x1 <= a.x0 + 1 or a.y1 <= b.y0 + 1 or b.y1 <= a.y0 + 1
+
+    assert all(inside(b) for b in axes)
+    assert all(apart(a, b) for i, a in enumerate(axes) for b in axes[i + 1 :])
+    assert inside(boxes["legend"]) and all(apart(boxes["legend"], b) for b in axes)
+    assert inside(boxes["title"]) and all(apart(boxes["title"], b) for b in axes)
+
+
 def test_iterations_projections_rejects_bad_input(tmp_path):
     initial = np.zeros((3, 3))
     with pytest.raises(ValueError, match="iterations is empty"):

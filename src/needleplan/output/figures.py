@@ -571,10 +571,22 @@ def plot_iterations_projections(
     limits = _axis_limits(allpts.min(axis=0), allpts.max(axis=0))
 
     n = len(panels)
-    fig = Figure(
-        figsize=(max(3.4 * n, 5.0), 6.0 + (0.3 if title else 0.0)), dpi=_DPI, layout="constrained"
-    )
+    width, height = max(3.4 * n, 5.0), 6.0 + (0.3 if title else 0.0)
+    fig = Figure(figsize=(width, height), dpi=_DPI)
     FigureCanvasAgg(fig)
+    # Fixed margins in inches (the grid is regular and only the outer panels carry labels):
+    # matplotlib's constrained layout measured every panel's ticks first, half of the time
+    # of a many-column figure. Left: tick labels and the two-line row labels; bottom: tick
+    # labels, the axis label and the legend; top: the column titles and the figure's title.
+    top = 0.45 + (0.35 if title else 0.0)
+    fig.subplots_adjust(
+        left=1.15 / width,
+        right=1.0 - 0.15 / width,
+        bottom=1.0 / height,
+        top=1.0 - top / height,
+        wspace=0.08,
+        hspace=0.1,
+    )
     axes = fig.subplots(2, n, sharex="all", sharey="row", squeeze=False)
     views = ((2, "side view\nz (mm)"), (0, "top view\nx (mm)"))  # vertical coordinate per row
     for row, (c, ylabel) in enumerate(views):
@@ -615,9 +627,16 @@ def plot_iterations_projections(
         axes[row, 0].set_ylim(*limits[c])  # shared along the row
     axes[0, 0].set_xlim(*limits[1])  # shared by all panels
     handles, labels = axes[0, 0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize="small")
+    fig.legend(
+        handles,
+        labels,
+        loc="lower center",
+        bbox_to_anchor=(0.5, 0.08 / height),
+        ncol=len(labels),
+        fontsize="small",
+    )
     if title:
-        fig.suptitle(title)
+        fig.suptitle(title, y=1.0 - 0.1 / height, va="top")
     return _save(fig, path)
 
 
