@@ -307,6 +307,54 @@ def test_a_single_precision_preconditioner_reaches_the_same_states(solver):
     assert g_s <= 1.25 * g_d + 2 * f_s
 
 
+@pytest.mark.parametrize("low_rank_terms", [64, 0])
+def test_gmres_is_preconditioned_by_the_kept_factor_corrected_for_new_springs(low_rank_terms):
+    """A kept factor, then springs added (named rank-one terms, as the embedded needle's
+    stations): corrected for them (Woodbury), the preconditioner is the new tangent's exact
+    inverse on a linear material, so GMRES converges in one iteration and nothing is
+    refactored; uncorrected (``max_low_rank_terms=0``) it needs about one iteration per new
+    spring. Both reach the direct solution."""
+    from needleplan.fem import LinearElastic
+    from needleplan.fem.augmented import AugmentedAssembler
+    from needleplan.fem.lowrank import LowRankTerms
+
+    mesh, nodes, vals = sheared_block(shape=(3, 3, 6), shear=0.5)
+    base = Assembler(mesh.nodes, mesh.tets, LinearElastic(lam=LAM, mu=MU))
+    n_dofs = base.n_dofs
+    cons = NodalConstraints.fixed(nodes, vals)
+    rng = np.random.default_rng(11)
+    cols = np.zeros((n_dofs, 8))
+    for j in range(8):  # springs on a few dofs each, as a station's mollified weights
+        cols[rng.choice(n_dofs, 6, replace=False), j] = rng.uniform(0.2, 1.0, 6)
+
+    def springs(r):
+        return LowRankTerms(np.arange(r), sp.csc_matrix(cols[:, :r]), np.full(r, 0.05))
+
+    opt = NewtonOptions(
+        rtol=1e-10,
+        reuse_factorization=True,
+        krylov_iterations=40,
+        krylov_min_dofs=0,
+        krylov_single_precision=False,
+        max_low_rank_terms=low_rank_terms,
+    )
+    b = 0.05 * cols.sum(axis=1)
+    first = solve_equilibrium(AugmentedAssembler(base, None, b, springs(2)), cons, options=opt)
+    assert first.factorizations == 1
+    asm = AugmentedAssembler(base, None, b, springs(8))  # six springs added
+    res = solve_equilibrium(
+        asm, cons, options=opt, u_start=first.displacement, factorization=first.factorization
+    )
+    direct = solve_equilibrium(asm, cons, options=NewtonOptions(rtol=1e-12))
+    scale = float(np.abs(direct.displacement).max())
+    assert float(np.abs(res.displacement - direct.displacement).max()) <= 1e-7 * scale
+    assert res.factorizations == 0
+    if low_rank_terms:
+        assert res.krylov_iterations == 1
+    else:
+        assert res.krylov_iterations >= 4
+
+
 def test_krylov_is_skipped_below_its_size_threshold():
     mesh, nodes, vals = sheared_block(shear=2.0)
     asm = Assembler(mesh.nodes, mesh.tets, NeoHookean(lam=LAM, mu=MU))

@@ -386,9 +386,9 @@ class SimulationConfig(_Model):
     # modified Newton: factor the kept tangent in single precision (where the solver can;
     # same iterations, cheaper factors and solves; double again where a fresh factor is slow)
     modified_newton_single_precision: bool = True
-    # modified Newton: correct a kept factor exactly (Woodbury) for up to this many changed
-    # needle springs (embedded needle: stations born, stuck or released) instead of letting it
-    # go stale (0: off)
+    # modified Newton and GMRES: correct a kept factor exactly (Woodbury) for up to this many
+    # changed needle springs (embedded needle: stations born, stuck or released) instead of
+    # letting it go stale (0: off); GMRES is preconditioned by the corrected factor
     newton_low_rank_terms: Annotated[int, Field(ge=0, le=1000)] = 64
     # modified Newton: renew an aging kept factor when a fresh one is cheaper on average,
     # costing a factorization as its flops over this many times a solve's (0: off; unset:

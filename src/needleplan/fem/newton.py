@@ -103,13 +103,16 @@ class NewtonOptions:
         the first iteration of a fresh single-precision factor converges slowly (its residual
         ratio exceeds ``reuse_max_ratio``), the solve refactors in double precision from then
         on.
-    max_low_rank_terms : with ``reuse_factorization`` and without GMRES, an assembler that names
-        the rank-one terms of a penalty coupling (a ``low_rank_terms`` attribute,
+    max_low_rank_terms : with ``reuse_factorization``, an assembler that names the rank-one
+        terms of a penalty coupling (a ``low_rank_terms`` attribute,
         :class:`~needleplan.fem.lowrank.LowRankTerms`: the embedded needle's springs) has a
         kept factor corrected exactly for the terms that changed since it was factored
         (Woodbury, :class:`~needleplan.fem.lowrank.CorrectedSolve`: one solve per new term),
         as long as at most this many changed (0: off). Springs added or released between
         steps then no longer make the kept factor slow; the material's tangent still ages.
+        Modified Newton solves with the corrected factor; GMRES is preconditioned by it (each
+        new spring otherwise costs about one GMRES iteration per Newton iteration, and the
+        spikes trigger refactorizations: 10 -> 6 on the 5k phantom with GMRES forced).
     refactor_flop_ratio : with ``reuse_factorization`` and without GMRES, also renew an aging
         kept factor before a solve when a fresh one is cheaper on average (0: off, only the
         ``reuse_max_ratio`` rule; None: the linear solver's ``refactor_flop_ratio`` attribute,
@@ -302,7 +305,8 @@ class _Increment:
         self.history: list[float] = []
         # the kept factor corrected for the coupling terms changed since (None: as it is)
         self.correction: tuple[CorrectedSolve, Array, Array] | None = None
-        if self.fact is not None and self.modified and options.max_low_rank_terms:
+        if self.fact is not None and (self.modified or self.krylov) and options.max_low_rank_terms:
+            # modified Newton solves with the corrected factor; GMRES is preconditioned by it
             self.correction = self._low_rank_correction()
         # Residuals below this are round-off (forces of strain ~1e-13 in double precision).
         self.roundoff = 1e3 * np.finfo(float).eps * assembler.force_scale
@@ -558,7 +562,8 @@ class _Increment:
             rhs = rhs - self.local(K_times(self.glob(g)))[self.free]
         if not float(np.linalg.norm(rhs)) > 0.0:
             return np.zeros(self.asm.n_dofs)
-        solve = self.fact.solve
+        # the kept factor, corrected for the springs changed since it was factored
+        solve = self.fact.solve if self.correction is None else self.correction[0]
         A = spla.LinearOperator((n_f, n_f), matvec=apply, dtype=np.float64)
         M = spla.LinearOperator((n_f, n_f), matvec=solve, dtype=np.float64)  # type: ignore[arg-type]
         count = [0]
