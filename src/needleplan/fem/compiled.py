@@ -17,7 +17,9 @@ the nodal-volume tet has the averaged pressure and ``b = beta lambda``.
 
 :func:`kernel_for` gives the compiled path of an :class:`~needleplan.fem.assembly.Assembler`
 when numba is installed (``pip install 'needleplan[fast]'``) and its material is exactly one
-of these two, else None (the numpy path). ``NEEDLEPLAN_NUMBA=0`` switches it off.
+of these two, else None (the numpy path). ``NEEDLEPLAN_NUMBA=0`` switches it off. The kernels
+themselves are in :mod:`needleplan.fem._numba_elements` (module-level, so that numba's cache
+serves them to the next process).
 """
 
 from __future__ import annotations

@@ -436,7 +436,9 @@ def get_linear_solver(spec: str | LinearSolver) -> LinearSolver:
             raise ValueError(
                 f"unknown linear solver {spec!r}; available: {sorted(_REGISTRY)}"
             ) from None
-    if isinstance(spec, LinearSolver):
+    # what isinstance(spec, LinearSolver) checks, without the Protocol's slow machinery (7 ms
+    # of a 0.5 s insertion: Newton asks for its solver's properties at every solve)
+    if callable(getattr(spec, "factorize", None)):
         return spec
     raise TypeError(f"a linear solver is a name or an object with factorize(), got {spec!r}")
 

@@ -52,6 +52,11 @@ from needleplan.fem.pinned import SymmetricUpper, symmetric_by_probe, upper_tria
 
 Array = NDArray[np.float64]
 log = logging.getLogger(__name__)
+_I32P = ctypes.POINTER(ctypes.c_int32)
+_I64P = ctypes.POINTER(ctypes.c_int64)
+# Pardiso's constant arguments (read only): maxfct = mnum = 1, msglvl = 0
+_ONE = ctypes.byref(ctypes.c_int32(1))
+_ZERO = ctypes.byref(ctypes.c_int32(0))
 
 _LIB: Any = None
 _LIB_ERROR: str | None = None
@@ -165,6 +170,12 @@ class _Handle:
         self.single = bool(single)
         self.pt = np.zeros(64, dtype=np.int64)
         self.iparm = np.zeros(64, dtype=np.int32)
+        # the arguments that stay the same for every call (ctypes objects cost microseconds
+        # each, and a solve of a small system costs tens of them)
+        self._pt_arg = self.pt.ctypes.data_as(_I64P)
+        self._iparm_arg = self.iparm.ctypes.data_as(_I32P)
+        self._args_of: sp.csr_matrix | None = None  # the matrix whose pointers are kept
+        self._matrix_args: tuple[Any, Any, Any] = (None, None, None)
         self.key: bytes | None = None  # pattern of the analysis held
         self.defaults = (3, 0)  # pardisoinit's iparm(2) and iparm(34), read by init()
         self.matrix: sp.csr_matrix | None = None  # arrays Pardiso may read again in solves
@@ -183,9 +194,15 @@ class _Handle:
             data = ia = ja = None
             n = max(self.n, 1)
         else:
-            data = A.data.ctypes.data_as(ctypes.c_void_p)
-            ia = A.indptr.ctypes.data_as(ctypes.POINTER(i32))
-            ja = A.indices.ctypes.data_as(ctypes.POINTER(i32))
+            if A is not self._args_of:
+                self._matrix_args = (
+                    A.data.ctypes.data,
+                    A.indptr.ctypes.data_as(_I32P),
+                    A.indices.ctypes.data_as(_I32P),
+                )
+                # kept for the solves with the factored matrix only (dropped with it)
+                self._args_of = A if A is self.matrix else None
+            data, ia, ja = self._matrix_args
             n = A.shape[0]
         nrhs = 1
         x = None
@@ -195,9 +212,9 @@ class _Handle:
             nrhs = 1 if b.ndim == 1 else b.shape[1]
             x = np.zeros_like(b)
         lib.pardiso(
-            self.pt.ctypes.data_as(ctypes.POINTER(ctypes.c_int64)),
-            ctypes.byref(i32(1)),  # maxfct
-            ctypes.byref(i32(1)),  # mnum
+            self._pt_arg,
+            _ONE,  # maxfct
+            _ONE,  # mnum
             ctypes.byref(i32(self.mtype)),
             ctypes.byref(i32(phase)),
             ctypes.byref(i32(n)),
@@ -206,10 +223,10 @@ class _Handle:
             ja,
             None,  # perm
             ctypes.byref(i32(nrhs)),
-            self.iparm.ctypes.data_as(ctypes.POINTER(i32)),
-            ctypes.byref(i32(0)),  # msglvl
-            None if b is None else b.ctypes.data_as(ctypes.c_void_p),
-            None if x is None else x.ctypes.data_as(ctypes.c_void_p),
+            self._iparm_arg,
+            _ZERO,  # msglvl
+            None if b is None else b.ctypes.data,
+            None if x is None else x.ctypes.data,
             ctypes.byref(err),
         )
         lib.MKL_Set_Num_Threads_Local(previous)
@@ -261,6 +278,8 @@ class _Handle:
             self.call(0, None)
             self.factored = False
         self.matrix = None
+        self._args_of = None
+        self._matrix_args = (None, None, None)
 
     def free(self) -> None:
         """Free all memory of this handle (phase -1)."""
@@ -269,6 +288,8 @@ class _Handle:
         self.key = None
         self.factored = False
         self.matrix = None
+        self._args_of = None
+        self._matrix_args = (None, None, None)
 
 
 class PardisoSolver:

@@ -15,7 +15,7 @@ reference's upper triangle and adds each value where it belongs, skipping the lo
 the dofs not kept and the pinned ones. The values are those of the scipy path exactly (each is
 copied or summed in the same order), so the factor and the answers are the same to the bit.
 None when numba is missing or an entry lies outside the reference (its pattern must grow: the
-scipy path does that).
+scipy path does that). The compiled pass is :mod:`needleplan.fem._numba_pinned`.
 """
 
 from __future__ import annotations

@@ -6,7 +6,8 @@ when every coordinate is at least ``-tol`` (the point is in the element), when i
 the mesh (no neighbour), or after ``max_steps`` steps. :func:`walk_to_points` runs compiled
 when numba is installed (``pip install 'needleplan[fast]'``; ``NEEDLEPLAN_NUMBA=0`` switches it
 off) and as a numpy loop over the walks still going otherwise: the same steps, so the same
-elements, and barycentric coordinates equal to round-off.
+elements, and barycentric coordinates equal to round-off. The compiled walk is
+:mod:`needleplan.mesh._numba_walk`.
 
 Units: coordinates in mm; barycentric coordinates are dimensionless and sum to 1.
 """
