@@ -17,6 +17,7 @@ from needleplan.fem.mollifier import (
     ball_support_pattern,
     mollified_weights,
     mollified_weights_for_radii,
+    stacked_rows,
     summed_csr,
     unique_rows,
 )
@@ -134,6 +135,25 @@ def test_summed_csr_is_scipys_coo_conversion():
     assert got.has_canonical_format and got.shape == (7, 40)
     empty = summed_csr(np.zeros(0, int), np.zeros(0, int), np.zeros(0), (3, 4))
     assert empty.nnz == 0 and empty.shape == (3, 4)
+
+
+def test_stacked_rows_is_scipys_vstack():
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(9)
+    top = sp.random(6, 30, density=0.2, format="csr", random_state=rng)
+    bottom = sp.random(2, 30, density=0.3, format="csr", random_state=rng)
+    bottom.indices = bottom.indices.astype(np.int64)  # mixed index types
+    for a, b in ((top, bottom), (sp.csr_matrix((0, 30)), bottom), (top, sp.csr_matrix((0, 30)))):
+        got = stacked_rows(a, b)
+        want = sp.vstack([a, b]).tocsr()
+        assert got.shape == want.shape
+        np.testing.assert_array_equal(got.indptr, want.indptr)
+        np.testing.assert_array_equal(got.indices, want.indices)
+        np.testing.assert_array_equal(got.data, want.data)
+        assert got.has_canonical_format
+    with pytest.raises(ValueError, match="column counts"):
+        stacked_rows(top, sp.csr_matrix((1, 29)))
 
 
 def test_unique_rows_is_numpys_row_unique():

@@ -45,6 +45,7 @@ from needleplan.fem.mollifier import (
     ball_support_pattern,
     mollified_weights,
     mollified_weights_for_radii,
+    stacked_rows,
 )
 from needleplan.fem.newton import solve_equilibrium
 from needleplan.insertion import (
@@ -214,14 +215,14 @@ class EmbeddedInsertion(RunState):
         if self.normal_radius == self.radius:
             W_new = mollified_weights(loc, reference_points, self.radius, self.n, elements)
             Wn_new = W_new
-            self.W = sp.vstack([self.W, W_new]).tocsr()
+            self.W = stacked_rows(self.W, W_new)
             self.Wn = self.W  # one ball: the same weights
         else:
             W_new, Wn_new = mollified_weights_for_radii(
                 loc, reference_points, (self.radius, self.normal_radius), self.n, elements
             )
-            self.W = sp.vstack([self.W, W_new]).tocsr()
-            self.Wn = sp.vstack([self.Wn, Wn_new]).tocsr()
+            self.W = stacked_rows(self.W, W_new)
+            self.Wn = stacked_rows(self.Wn, Wn_new)
         self._add_spring_columns(W_new, Wn_new)
         self.centres = np.concatenate([self.centres, reference_points])
         self.state = np.concatenate([self.state, np.full(len(anchors), state, dtype=np.int64)])

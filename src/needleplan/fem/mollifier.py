@@ -148,6 +148,32 @@ def summed_csr(
     return out
 
 
+def stacked_rows(top: sp.csr_matrix, bottom: sp.csr_matrix) -> sp.csr_matrix:
+    """The CSR matrix of ``top``'s rows (m, n) followed by ``bottom``'s (k, n).
+
+    What ``scipy.sparse.vstack([top, bottom]).tocsr()`` gives (the same entries in the same
+    order), by concatenating the arrays: a growing weight matrix gets a station's row at every
+    needle step, where ``vstack`` costs about 0.26 ms against 0.08 ms.
+    """
+    if top.shape[1] != bottom.shape[1]:
+        raise ValueError(f"column counts differ: {top.shape} and {bottom.shape}")
+    nnz = top.indptr[-1]
+    index_dtype = np.int32 if max(top.shape[1], nnz + bottom.indptr[-1]) < 2**31 - 1 else np.int64
+    out = sp.csr_matrix(
+        (
+            np.concatenate([top.data[:nnz], bottom.data[: bottom.indptr[-1]]]),
+            np.concatenate([top.indices[:nnz], bottom.indices[: bottom.indptr[-1]]]).astype(
+                index_dtype, copy=False
+            ),
+            np.concatenate([top.indptr, bottom.indptr[1:] + nnz]).astype(index_dtype, copy=False),
+        ),
+        shape=(top.shape[0] + bottom.shape[0], top.shape[1]),
+    )
+    if top.has_canonical_format and bottom.has_canonical_format:
+        out.has_canonical_format = True
+    return out
+
+
 def unique_rows(index: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """``np.unique(index, axis=0, return_inverse=True)`` for integer rows (m, 3), faster.
 
