@@ -79,7 +79,7 @@ def _mkl_runtime() -> ctypes.CDLL:
     named = os.environ.get("PYPARDISO_MKL_RT")
     if named:
         return ctypes.CDLL(named)
-    for base in (sys.prefix, site.USER_BASE or ""):
+    for base in (b for b in (sys.prefix, site.USER_BASE) if b):
         for folder in ("lib", "Lib", "Library/bin"):
             for path in sorted(glob.glob(os.path.join(base, folder, "*mkl_rt*")), key=len):
                 try:
@@ -95,7 +95,7 @@ def _mkl_runtime() -> ctypes.CDLL:
 
 
 def _load() -> Any:
-    """The loaded ``mkl_rt`` library (found by pypardiso), with the prototypes set; cached."""
+    """The loaded ``mkl_rt`` library (:func:`_mkl_runtime`), with the prototypes set; cached."""
     global _LIB, _LIB_ERROR
     with _LIB_LOCK:
         if _LIB is None and _LIB_ERROR is None:
