@@ -66,8 +66,7 @@ def test_compiled_path_only_for_its_materials_and_can_be_switched_off(monkeypatc
     assert kernel_for(asm) is not None
     monkeypatch.setenv("NEEDLEPLAN_NUMBA", "0")
     assert kernel_for(asm) is None
-    monkeypatch.setattr(compiled_mod, "_KERNEL", None)
-    monkeypatch.setattr(compiled_mod, "_TRIED", True)
+    monkeypatch.setattr(compiled_mod, "_kernel", lambda: None)
     monkeypatch.delenv("NEEDLEPLAN_NUMBA")
     assert kernel_for(asm) is None  # numba missing: the numpy path
 

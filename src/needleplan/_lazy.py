@@ -1,13 +1,16 @@
 """Lazy package attributes (PEP 562): a package names its exports without importing them.
 
 ``import needleplan`` then costs almost nothing (no numpy, scipy or matplotlib), and each name
-imports its module on first use; the CLI starts fast and so do worker processes.
+imports its module on first use; the CLI starts fast and so do worker processes. The compiled
+kernels (numba, optional) are imported the same way, on first use (:func:`numba_kernels`).
 """
 
 from __future__ import annotations
 
+import functools
 import importlib
 from collections.abc import Callable, Iterable
+from types import ModuleType
 from typing import Any
 
 
@@ -43,3 +46,17 @@ def lazy_exports(
         return sorted(set(vars(sys.modules[package])) | set(exports) | subs)
 
     return __getattr__, __dir__
+
+
+@functools.cache
+def numba_kernels(module: str) -> ModuleType | None:
+    """The kernel module ``module`` (one that imports numba), or None when numba is missing.
+
+    Imported once per process, on first use: its kernels are module-level, so that numba's
+    on-disk cache serves them to the next process (compiled once per installation).
+    """
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return None
+    return importlib.import_module(module)

@@ -31,7 +31,7 @@ from needleplan.fem.newton import NewtonOptions, solve_equilibrium
 from needleplan.fem.nodal_volume import ELEMENTS, make_assembler
 from needleplan.mesh.locate import PointLocator
 from needleplan.mesh.tetmesh import TetMesh
-from needleplan.needle.adapt import relocate_to_point
+from needleplan.needle.adapt import incident_elements, relocate_to_point
 from needleplan.needle.friction import NodeState, StickSlipLaw, friction_lengths, next_states
 from needleplan.needle.pose import NeedlePose, orthonormal_frame
 from needleplan.needle.targets import MaterialPoints
@@ -369,14 +369,14 @@ class _Insertion(RunState):
         if reloc is None:
             return None
         k = reloc.node
-        offsets, elements = self.incidence
-        self.tip_seed = int(elements[offsets[k]])
+        around = incident_elements(*self.incidence, k)  # the moved node's elements
+        self.tip_seed = int(around[0])
         self.reference_locator.move_nodes([k], reloc.reference_position[None, :])
         self.last_quality = reloc.min_dihedral_deg
         current = self.targets.positions(self.X + self.u, self.tets)
         self.X[k] = reloc.reference_position
         self.u[k] = point - reloc.reference_position
-        self.asm.set_reference(self.X, elements[offsets[k] : offsets[k + 1]])
+        self.asm.set_reference(self.X, around)
         self.cache = None
         # Targets keep their current positions: they are re-located in the deformed mesh, and
         # their reference coordinates follow from the same barycentric coordinates.

@@ -32,19 +32,10 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from needleplan._lazy import numba_kernels
 from needleplan.fem.materials import LinearElastic, NeoHookean, _check_positive
 
 Array = NDArray[np.float64]
-_KERNEL: Any = None
-_TRIED = False
-
-
-def _compile() -> Any:
-    from needleplan.fem import _numba_elements as kernels
-
-    return kernels.volume_measure, kernels.assemble_pressure, kernels.averaged_pressure
-
-
 def numba_available() -> bool:
     """Whether numba is importable (the kernel compiles on first use)."""
     try:
@@ -55,12 +46,9 @@ def numba_available() -> bool:
 
 
 def _kernel() -> Any:
-    global _KERNEL, _TRIED
-    if not _TRIED:
-        _TRIED = True
-        if numba_available():
-            _KERNEL = _compile()
-    return _KERNEL
+    """The compiled (volume_measure, assemble_pressure, averaged_pressure), or None."""
+    k = numba_kernels("needleplan.fem._numba_elements")
+    return None if k is None else (k.volume_measure, k.assemble_pressure, k.averaged_pressure)
 
 
 def kernel_for(asm: Any) -> Callable[[Array, bool], tuple[Array, sp.csr_matrix | None]] | None:

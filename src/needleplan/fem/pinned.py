@@ -28,6 +28,8 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from needleplan._lazy import numba_kernels
+
 Array = NDArray[np.float64]
 
 __all__ = [
@@ -37,10 +39,6 @@ __all__ = [
     "upper_pattern",
     "upper_triangle",
 ]
-
-_KERNEL: Any = None
-_TRIED = False
-
 
 @dataclass(frozen=True, eq=False)
 class SymmetricUpper:
@@ -117,23 +115,12 @@ def symmetric_by_probe(A: sp.csr_matrix) -> bool:
     return abs(float(y @ Ax) - float(x @ Ay)) <= 1e-12 * scale + 1e-300
 
 
-def _compile() -> Any:
-    from needleplan.fem import _numba_pinned as kernels
-
-    return kernels.fill
-
-
 def _kernel() -> Any:
-    global _KERNEL, _TRIED
-    if not _TRIED:
-        _TRIED = True
-        if os.environ.get("NEEDLEPLAN_NUMBA", "1") != "0":
-            try:
-                import numba  # noqa: F401
-            except ImportError:
-                return None
-            _KERNEL = _compile()
-    return _KERNEL
+    """The compiled pass, or None (numba missing, or switched off)."""
+    if os.environ.get("NEEDLEPLAN_NUMBA", "1") == "0":
+        return None
+    k = numba_kernels("needleplan.fem._numba_pinned")
+    return None if k is None else k.fill
 
 
 def available() -> bool:

@@ -20,11 +20,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from needleplan._lazy import numba_kernels
+
 __all__ = ["barycentric_from_inverse", "walk_to_points"]
-
-_COMPILED: Any = None
-_TRIED = False
-
 
 def barycentric_from_inverse(
     inv: NDArray[np.float64], origin: NDArray[np.float64], points: NDArray[np.float64]
@@ -34,21 +32,10 @@ def barycentric_from_inverse(
     return np.concatenate([1.0 - lam.sum(axis=-1, keepdims=True), lam], axis=-1)
 
 
-def _compile() -> Any:
-    from needleplan.mesh import _numba_walk as kernels
-
-    return kernels.walk
-
-
 def _compiled() -> Any:
-    global _COMPILED, _TRIED
-    if not _TRIED:
-        _TRIED = True
-        try:
-            _COMPILED = _compile()
-        except ImportError:
-            _COMPILED = None
-    return _COMPILED
+    """The compiled walk, or None without numba."""
+    k = numba_kernels("needleplan.mesh._numba_walk")
+    return None if k is None else k.walk
 
 
 def walk_to_points(
