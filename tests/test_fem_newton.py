@@ -554,3 +554,56 @@ def test_cost_based_renewal_of_the_kept_factor():
     assert NewtonOptions(refactor_flop_ratio=None).refactor_flop_ratio is None
     with pytest.raises(ValueError, match="refactor_flop_ratio"):
         NewtonOptions(refactor_flop_ratio=-1.0)
+
+
+def _needle_sequence(max_constraint_changes, solver="scipy"):
+    """A sheared block threaded by a needle-like set: each solve adds a node stuck in the
+    needle's frame, lets an earlier one slip along the axis (turned frame, axial component
+    free) and moves the stuck ones; solved by modified Newton with the kept factor carried
+    along. Returns the states, the total factorizations, and the same states by direct Newton.
+    """
+    mesh, nodes, vals = sheared_block(shape=(3, 3, 4), shear=2.0)
+    asm = Assembler(mesh.nodes, mesh.tets, NeoHookean(lam=LAM, mu=MU))
+    supports = NodalConstraints.fixed(nodes, vals)
+    axis = np.array([0.0, 0.0, 1.0])
+    R = np.array([axis, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    inner = np.setdiff1d(np.arange(mesh.n_nodes), nodes)
+    path = inner[np.argsort(np.linalg.norm(mesh.nodes[inner, :2] - L / 2, axis=1))][:4]
+    opt = NewtonOptions(
+        rtol=1e-10, reuse_factorization=True, anderson_depth=5,
+        max_constraint_changes=max_constraint_changes, linear_solver=solver,
+    )
+    u = None
+    fact = None
+    states, ref, facts = [], [], 0
+    for k in range(1, path.size + 1):
+        on = path[:k]
+        mask = np.ones((k, 3), dtype=bool)
+        mask[: k - 1, 0] = False  # the earlier ones slip, the newest is stuck
+        values = np.zeros((k, 3))
+        values[:, 0] = 0.05 * k  # the stuck node moves along the axis
+        values[:, 1] = 0.02 * k
+        cons = supports.joined(on, np.broadcast_to(R, (k, 3, 3)), mask, values)
+        res = solve_equilibrium(asm, cons, options=opt, u_start=u, factorization=fact)
+        fact = res.take_factorization()
+        u = res.displacement
+        facts += res.factorizations
+        states.append(u)
+        ref.append(solve_equilibrium(asm, cons, options=NewtonOptions(rtol=1e-10)).displacement)
+    return states, facts, ref
+
+
+@pytest.mark.parametrize("solver", ["scipy", "pardiso"])
+def test_a_kept_factor_bordered_to_new_constraints_reaches_the_same_states(solver):
+    """Nodes picked up, stuck and slipping in a turned frame at every solve: with bordering
+    (max_constraint_changes) the kept factor serves the changed sets, so the sequence needs
+    fewer factorizations than refactoring at every change, and reaches the direct Newton
+    states to the tolerance."""
+    _skip_unless_installed(solver)
+    bordered, facts_b, ref = _needle_sequence(48, solver)
+    plain, facts_p, _ = _needle_sequence(0, solver)
+    for a, b, r in zip(bordered, plain, ref, strict=True):
+        np.testing.assert_allclose(a, r, atol=1e-7)
+        np.testing.assert_allclose(b, r, atol=1e-7)
+    assert facts_p >= 4  # one per constrained set at least
+    assert facts_b < facts_p

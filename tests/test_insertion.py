@@ -322,13 +322,14 @@ def test_an_insertion_factors_on_one_pattern_and_depends_on_its_inputs_only(mode
 
     register_linear_solver("test-recording", Recording("rcm", mixed_form=True))
     register_linear_solver("test-extracted", FunctionSolver(extracted))
-    # the reuse ratio of 16 December and no low-rank corrections: more factorizations, more
-    # patterns to share
+    # the reuse ratio of 16 December and no low-rank corrections or bordering: more
+    # factorizations, more patterns to share
     base = [
         "mesh.preset=paper",
         "needle.depth_mm=30",
         "simulation.newton_reuse_ratio=0.6",
         "simulation.newton_low_rank_terms=0",
+        "simulation.newton_constraint_changes=0",
         *model,
     ]
     runs = [

@@ -128,6 +128,7 @@ class InsertionSettings:
             anderson_depth=5,
             modified_single_precision=True,
             max_low_rank_terms=64,
+            max_constraint_changes=48,
             refactor_flop_ratio=None,
         )
     )

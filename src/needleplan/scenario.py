@@ -390,6 +390,10 @@ class SimulationConfig(_Model):
     # changed needle springs (embedded needle: stations born, stuck or released) instead of
     # letting it go stale (0: off); GMRES is preconditioned by the corrected factor
     newton_low_rank_terms: Annotated[int, Field(ge=0, le=1000)] = 64
+    # modified Newton: extend a kept factor exactly (bordering) to a constrained set changed
+    # in up to this many directions (nodal needle: nodes picked up, stuck or slipping)
+    # instead of refactoring at every change (0: off)
+    newton_constraint_changes: Annotated[int, Field(ge=0, le=1000)] = 48
     # modified Newton: renew an aging kept factor when a fresh one is cheaper on average,
     # costing a factorization as its flops over this many times a solve's (0: off; unset:
     # the linear solver's own figure, 8 for Pardiso, 0 for scipy's SuperLU)
@@ -463,6 +467,7 @@ class SimulationConfig(_Model):
                 anderson_depth=self.newton_anderson_depth,
                 modified_single_precision=self.modified_newton_single_precision,
                 max_low_rank_terms=self.newton_low_rank_terms,
+                max_constraint_changes=self.newton_constraint_changes,
                 refactor_flop_ratio=self.newton_refactor_flop_ratio,
                 krylov_iterations=self.krylov_iterations,
                 krylov_min_dofs=self.krylov_min_dofs,

@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 from needleplan.errors import ConvergenceError, ElementInversionError, SolverError
 from needleplan.fem.acceleration import AndersonMixing
 from needleplan.fem.assembly import Assembler
+from needleplan.fem.bordered import BorderedSolve
 from needleplan.fem.condensed import (
     condensed_parts,
     force_and_tangent,
@@ -113,6 +114,13 @@ class NewtonOptions:
         Modified Newton solves with the corrected factor; GMRES is preconditioned by it (each
         new spring otherwise costs about one GMRES iteration per Newton iteration, and the
         spikes trigger refactorizations: 10 -> 6 on the 5k phantom with GMRES forced).
+    max_constraint_changes : with ``reuse_factorization`` and without GMRES, a kept factor
+        whose constrained set differs from the solve's at a few nodes (the nodal needle picks
+        up a node, a node sticks or slips) solves the new reduced system exactly for the
+        tangent it factored, by bordering (:class:`~needleplan.fem.bordered.BorderedSolve`:
+        one solve per removed or added direction, kept with the factor), as long as at most
+        this many directions changed since it was factored (0: off: refactor at every
+        change). The factor keeps its tangent for that.
     refactor_flop_ratio : with ``reuse_factorization`` and without GMRES, also renew an aging
         kept factor before a solve when a fresh one is cheaper on average (0: off, only the
         ``reuse_max_ratio`` rule; None: the linear solver's ``refactor_flop_ratio`` attribute,
@@ -142,6 +150,7 @@ class NewtonOptions:
     anderson_depth: int = 0
     modified_single_precision: bool = False
     max_low_rank_terms: int = 0
+    max_constraint_changes: int = 0
     refactor_flop_ratio: float | None = 0.0
 
     def __post_init__(self) -> None:
@@ -153,8 +162,10 @@ class NewtonOptions:
             raise ValueError("iteration limits must be non-negative (max_iterations >= 1)")
         if not 1e-8 <= self.krylov_forcing_max < 1:
             raise ValueError("krylov_forcing_max must be in [1e-8, 1)")
-        if self.anderson_depth < 0 or self.max_low_rank_terms < 0:
-            raise ValueError("anderson_depth and max_low_rank_terms must be >= 0")
+        if min(self.anderson_depth, self.max_low_rank_terms, self.max_constraint_changes) < 0:
+            raise ValueError(
+                "anderson_depth, max_low_rank_terms and max_constraint_changes must be >= 0"
+            )
         if self.krylov_iterations < 0 or self.krylov_refactor_after < 1 or self.krylov_min_dofs < 0:
             raise ValueError(
                 "krylov_iterations and krylov_min_dofs must be >= 0, krylov_refactor_after >= 1"
@@ -179,6 +190,15 @@ class Factorization:
     solved_terms: dict[int, Array] = field(default_factory=dict)
     #: the Newton iterations of every solve this factor served, in order
     served: list[int] = field(default_factory=list)
+    #: the summed tangent (3n, 3n) it factored and its constraint set, kept for bordering
+    #: (:class:`~needleplan.fem.bordered.BorderedSolve`; None: not kept)
+    tangent: sp.csr_matrix | None = field(default=None, repr=False)
+    constraints: NodalConstraints | None = field(default=None, repr=False)
+    #: the bordering columns and their solves, by direction (shared by the borderings)
+    bordering: dict[bytes, tuple[Array, Array]] = field(default_factory=dict, repr=False)
+    #: the last bordering built, by the key of its constraint set (the next solves mostly
+    #: have the same set)
+    last_bordered: dict[bytes, BorderedSolve] = field(default_factory=dict, repr=False)
 
     @property
     def single(self) -> bool:
@@ -277,6 +297,8 @@ class _Increment:
         self.fact = (
             factorization if factorization is not None and factorization.key == self.key else None
         )
+        # the kept factor extended by bordering to this solve's constrained set (None: as it is)
+        self.bordered: BorderedSolve | None = None
         self.factorizations = 0
         self.iterations = 0
         self.krylov_iterations = 0
@@ -287,16 +309,19 @@ class _Increment:
         # single precision for the kept factor of modified Newton (see NewtonOptions)
         self.modified_single = options.modified_single_precision and self.modified
         self.fresh_single = False  # the last step came from a fresh single-precision factor
+        if self.fact is None and factorization is not None and self.modified:
+            self.fact, self.bordered = self._bordered(factorization)
         if self.fact is not None and not self.krylov and self.fact.single:
             if not self.modified_single:  # a preconditioner cannot serve as a direct solver
-                self.fact = None
+                self.fact = self.bordered = None
         flop_ratio = options.refactor_flop_ratio
         if flop_ratio is None:
             flop_ratio = refactor_flop_ratio(options.linear_solver)
         if self.fact is not None and self.modified and flop_ratio > 0:
             cost = self.fact.cost_in_iterations(flop_ratio)
             if cost is not None and renewal_due(self.fact.served, cost):
-                self.fact = None  # aged past its worth: the first iteration refactors
+                # aged past its worth: the first iteration refactors
+                self.fact = self.bordered = None
         self.fact_iterations = 0  # iterations on the kept factor in this solve
         # the linear solver factors condensed tangents in their mixed form: ask the assembler
         # for tangents with the coupling unsummed (needleplan.fem.condensed)
@@ -317,6 +342,36 @@ class _Increment:
             if options.anderson_depth and self.modified
             else None
         )
+
+    def _bordered(
+        self, fact: Factorization
+    ) -> tuple[Factorization | None, BorderedSolve | None]:
+        """The kept factor and its bordering to this solve's constrained set, if it applies.
+
+        Only for a factor that kept its tangent and constraints, whose low-rank terms are still
+        the assembler's, with at most ``max_constraint_changes`` directions changed.
+        """
+        limit = self.opt.max_constraint_changes
+        if not limit or fact.tangent is None or fact.constraints is None or fact.solve is None:
+            return None, None
+        now = getattr(self.asm, "low_rank_terms", None)
+        if now is not None and (fact.terms is None or now.minus(fact.terms).rank):
+            return None, None  # the springs changed too: not both corrections at once
+        if self.key in fact.last_bordered:
+            return fact, fact.last_bordered[self.key]
+        bordered = BorderedSolve(
+            fact.solve,  # type: ignore[arg-type]
+            fact.tangent,
+            fact.constraints,
+            self.c,
+            limit,
+            fact.bordering,
+        )
+        if not bordered.ok:
+            return None, None
+        fact.last_bordered.clear()
+        fact.last_bordered[self.key] = bordered
+        return fact, bordered
 
     def _low_rank_correction(self) -> tuple[CorrectedSolve, Array, Array] | None:
         """The kept factor's Woodbury correction for the assembler's changed low-rank terms.
@@ -351,11 +406,15 @@ class _Increment:
         assert self.fact is not None
         if self.correction is not None:
             return self.correction[0](rhs)
+        if self.bordered is not None:
+            return self.bordered(rhs)
         return self.fact.solve(rhs)  # type: ignore[operator, no-any-return]
 
     def _prescribed_columns(self, gap: Array) -> Array:
         """``K_fp @ gap``: the free rows' response to the prescribed increments (corrected)."""
         assert self.fact is not None
+        if self.bordered is not None:
+            return self.bordered.prescribed_columns(gap)
         out = self.fact.K_fp @ gap
         if self.correction is not None:
             corrected, U_p, weights = self.correction
@@ -390,7 +449,7 @@ class _Increment:
             K_loc = parts.local
             K_fp = parts.block(self.free, self.pd)
         self.fact = None  # free the old factorization before computing the next
-        self.correction = None
+        self.correction = self.bordered = None
         if self.mixing is not None:
             self.mixing.reset()  # the fixed-point map changes with the factor
         solve = None
@@ -398,7 +457,15 @@ class _Increment:
             solve = factorize_free(
                 self.opt.linear_solver, K_loc, self.free, parts, single, self.patterns
             )
-        self.fact = Factorization(self.key, solve, K_fp, getattr(self.asm, "low_rank_terms", None))
+        keep = self.opt.max_constraint_changes > 0 and self.modified and parts is None
+        self.fact = Factorization(
+            self.key,
+            solve,
+            K_fp,
+            getattr(self.asm, "low_rank_terms", None),
+            tangent=K if keep else None,
+            constraints=self.c if keep else None,
+        )
         self.factorizations += 1
         self.fact_iterations = 0
         return K
