@@ -504,19 +504,20 @@ class _Increment:
         dnorm = np.inf
         r_last = np.inf  # residual before the last increment
         r0 = None
+        f_ext_norm = float(np.linalg.norm(f_ext))
+        reached = 1e-12 * (1.0 + float(np.abs(v_target).max(initial=0.0)))
+        r_f: Array | None = None  # the free residual at u, when the line search has it
         for it in range(opt.max_iterations + 1):
             f_int, K = cache
-            r_loc = self.local(f_int - f_ext)
-            r_f = r_loc[self.free]
+            if r_f is None:
+                r_f = self.local(f_int - f_ext)[self.free]
             rnorm = float(np.linalg.norm(r_f))
             self.history.append(rnorm)
-            ref = max(float(np.linalg.norm(f_int)), float(np.linalg.norm(f_ext)))
+            ref = max(float(np.linalg.norm(f_int)), f_ext_norm)
             tol = opt.rtol * ref + opt.atol + self.roundoff
             u_loc = self.local(u)
             gap = v_target - u_loc[self.pd]
-            closed = float(np.abs(gap).max(initial=0.0)) <= 1e-12 * (
-                1.0 + float(np.abs(v_target).max(initial=0.0))
-            )
+            closed = float(np.abs(gap).max(initial=0.0)) <= reached
             if it > 0 and closed and rnorm <= tol:
                 # size of the next increment, estimated from the last one and the residual ratio
                 # (quadratic convergence makes it negligible once the residual has collapsed)
@@ -593,7 +594,7 @@ class _Increment:
                     "is rigid-body motion prevented by the supports?",
                     reason="diverged",
                 )
-            u, cache, alpha = self._line_search(u, d, f_ext, rnorm if closed else None)
+            u, cache, alpha, r_f = self._line_search(u, d, f_ext, rnorm if closed else None)
             dnorm = alpha * float(np.linalg.norm(d))
             r_last = rnorm if closed else np.inf
         raise AssertionError("unreachable")  # pragma: no cover
@@ -667,10 +668,14 @@ class _Increment:
 
     def _line_search(
         self, u: Array, d: Array, f_ext: Array, rnorm: float | None
-    ) -> tuple[Array, tuple[Array, sp.csr_matrix], float]:
-        """Backtrack until every J > 0 and (when far from the solution) the residual falls."""
+    ) -> tuple[Array, tuple[Array, sp.csr_matrix], float, Array | None]:
+        """Backtrack until every J > 0 and (when far from the solution) the residual falls.
+
+        Returns the new state, its force (and tangent), the step length, and the free residual
+        there when it was computed (None: not).
+        """
         alpha = 1.0
-        best: tuple[float, Array, tuple[Array, sp.csr_matrix], float] | None = None
+        best: tuple[float, Array, tuple[Array, sp.csr_matrix], float, Array] | None = None
         for _ in range(self.opt.line_search_steps + 1):
             u_try = u + alpha * d
             try:
@@ -679,17 +684,18 @@ class _Increment:
                 alpha *= 0.5
                 continue
             if rnorm is None or rnorm <= 1e3 * (self.opt.atol + self.roundoff):
-                return u_try, cache, alpha
-            r_try = float(np.linalg.norm(self.local(cache[0] - f_ext)[self.free]))
+                return u_try, cache, alpha, None
+            r_f = self.local(cache[0] - f_ext)[self.free]
+            r_try = float(np.linalg.norm(r_f))
             if r_try <= (1 - 1e-4 * alpha) * rnorm:
-                return u_try, cache, alpha
+                return u_try, cache, alpha, r_f
             if best is None or r_try < best[0]:
-                best = (r_try, u_try, cache, alpha)
+                best = (r_try, u_try, cache, alpha, r_f)
             if best is not None and alpha < 0.1:
                 break
             alpha *= 0.5
         if best is not None:
-            return best[1], best[2], best[3]
+            return best[1], best[2], best[3], best[4]
         raise ElementInversionError(
             "every step length along the Newton direction inverts an element (J <= 0)",
             reason="inverted",
