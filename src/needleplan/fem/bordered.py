@@ -72,9 +72,17 @@ def changed_directions(
     added: list[tuple[int, Array]] = []
     for k in np.flatnonzero(differs).tolist():
         i = int(both[k])
+        if not np.any(np.abs(f0[k] - f1[k]) > 1e-14):  # the same frame: the masks differ
+            removed += [(i, f0[k][j]) for j in np.flatnonzero(~m0[k] & m1[k]).tolist()]
+            added += [(i, f0[k][j]) for j in np.flatnonzero(m0[k] & ~m1[k]).tolist()]
+            continue
         B0 = f0[k][~m0[k]].T  # (3, k0): the old free local axes in global components
         B1 = f1[k][~m1[k]].T
         k0, k1 = B0.shape[1], B1.shape[1]
+        if k0 == 3 or k1 == 3:  # one space is all of R^3: the other's complement differs
+            removed += [(i, f1[k][j]) for j in np.flatnonzero(m1[k]).tolist()] if k0 == 3 else []
+            added += [(i, f0[k][j]) for j in np.flatnonzero(m0[k]).tolist()] if k1 == 3 else []
+            continue
         if k0 and k1:
             U, s, Vt = np.linalg.svd(B0.T @ B1)
         else:
