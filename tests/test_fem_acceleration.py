@@ -150,3 +150,36 @@ def test_mixing_is_the_least_squares_step_also_for_dependent_differences():
         d = mix.step(x, g)
     gamma, *_ = np.linalg.lstsq(dG[:, :3], gs[3], rcond=None)
     np.testing.assert_allclose(d, gs[3] - (dX[:, :3] + dG[:, :3]) @ gamma, atol=1e-10)
+
+
+def test_the_compiled_step_takes_the_numpy_steps():
+    """numba's step and numpy's give the same steps to round-off along a whole iteration,
+    through a full ring (depth 3 of 12 steps), a restart, a reset and an untrusted step."""
+    pytest.importorskip("numba")
+    A, M, b = _linear_problem(n=12, seed=5)
+
+    def g(x):
+        return np.linalg.solve(M, b - A @ x)
+
+    mixings = [AndersonMixing(3, compiled=c) for c in (False, True)]
+    xs = [np.zeros(b.size), np.zeros(b.size)]
+    for k in range(12):
+        steps = [m.step(x, g(x)) for m, x in zip(mixings, xs, strict=True)]
+        np.testing.assert_allclose(steps[1], steps[0], rtol=1e-9, atol=1e-13)
+        assert mixings[0].size == mixings[1].size == min(k, 3)
+        xs = [x + s for x, s in zip(xs, steps, strict=True)]
+    for m in mixings:
+        m.restart()
+    after = [m.step(x + 1.0, g(x + 1.0)) for m, x in zip(mixings, xs, strict=True)]
+    np.testing.assert_allclose(after[1], after[0], rtol=1e-9, atol=1e-13)
+    for m in mixings:
+        m.reset()
+        assert m.size == 0
+    # a step far longer than max_growth x the plain step: plain step, history forgotten
+    tight = [AndersonMixing(2, max_growth=1e-3, compiled=c) for c in (False, True)]
+    x0 = np.zeros(b.size)
+    for m in tight:
+        m.step(x0, g(x0))
+        out = m.step(x0 + g(x0), g(x0 + g(x0)))
+        np.testing.assert_array_equal(out, g(x0 + g(x0)))
+        assert m.size == 0

@@ -23,7 +23,8 @@ import json
 import numpy as np
 import scipy.sparse as sp
 from needleplan.fem import NeoHookean, pinned
-from needleplan.fem import _numba_elements, _numba_pinned
+from needleplan.fem import _numba_anderson, _numba_elements, _numba_pinned
+from needleplan.fem.acceleration import AndersonMixing
 from needleplan.fem.nodal_volume import NodalVolumeAssembler
 from needleplan.mesh import _numba_walk
 from needleplan.mesh.locate import PointLocator
@@ -40,12 +41,16 @@ L = sp.identity(4, format="csr") * 2.0
 upper = pinned.upper_pattern(L)
 keep = np.arange(4, dtype=np.int64)
 assert pinned.pinned_upper_values(L, None, None, keep, keep, upper) is not None
+mixing = AndersonMixing(2)
+for k in range(3):
+    mixing.step(np.full(4, float(k)), np.full(4, 1.0 / (k + 1)))
 kernels = {
     "volume_measure": _numba_elements.volume_measure,
     "assemble_pressure": _numba_elements.assemble_pressure,
     "averaged_pressure": _numba_elements.averaged_pressure,
     "fill": _numba_pinned.fill,
     "walk": _numba_walk.walk,
+    "anderson_step": _numba_anderson.anderson_step,
 }
 print(json.dumps({
     name: [sum(k.stats.cache_hits.values()), sum(k.stats.cache_misses.values())]

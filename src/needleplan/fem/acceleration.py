@@ -17,10 +17,22 @@ extra residual or solve.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 from numpy.typing import NDArray
 
+from needleplan._lazy import numba_kernels
+
 Array = NDArray[np.float64]
+
+
+def _compiled_step():  # type: ignore[no-untyped-def]
+    """The compiled Anderson step (:mod:`needleplan.fem._numba_anderson`), or None (numpy)."""
+    if os.environ.get("NEEDLEPLAN_NUMBA", "1") == "0":
+        return None
+    k = numba_kernels("needleplan.fem._numba_anderson")
+    return None if k is None else k.anderson_step
 
 
 class AndersonMixing:
@@ -32,13 +44,30 @@ class AndersonMixing:
     max_growth : a mixed step longer than this many times the plain step is not trusted
         (the least-squares problem was ill-conditioned): the plain step is used and the
         history restarted.
+    compiled : take each step in one numba call (:mod:`needleplan.fem._numba_anderson`: the
+        same steps to round-off, several times faster at the paper's 1710 unknowns) instead of
+        numpy's array operations; None (default): when numba is installed and
+        ``NEEDLEPLAN_NUMBA`` is not 0.
     """
 
-    def __init__(self, depth: int, max_growth: float = 10.0) -> None:
+    def __init__(
+        self, depth: int, max_growth: float = 10.0, compiled: bool | None = None
+    ) -> None:
         if depth < 1:
             raise ValueError("depth must be >= 1")
         self.depth = int(depth)
         self.max_growth = float(max_growth)
+        self._kernel = _compiled_step() if compiled is not False else None
+        if compiled and self._kernel is None:
+            raise ImportError(
+                "the compiled Anderson step needs numba: pip install 'needleplan[fast]'"
+            )
+        # the compiled step's arrays (allocated at its first step): the last pair (2, n), the
+        # ring of differences (2, depth, n), dG^T dG by slots, [held, oldest, has last]
+        self._last = np.zeros((2, 0))
+        self._ring = np.zeros((2, self.depth, 0))
+        self._slot_gram = np.zeros((self.depth, self.depth))
+        self._state = np.zeros(3, dtype=np.int64)
         self._x: Array | None = None  # last iterate, (n,)
         self._g: Array | None = None  # its plain step, (n,)
         self._dx: list[Array] = []
@@ -47,6 +76,7 @@ class AndersonMixing:
 
     def reset(self) -> None:
         """Forget the history (the map changed: a new factorization or new constraints)."""
+        self._state[:] = 0
         self._x = self._g = None
         self._dx.clear()
         self._dg.clear()
@@ -59,12 +89,28 @@ class AndersonMixing:
         factorization, free dofs and frames): each difference pair still samples the same
         Jacobian, but the last iterate and the next one belong to different maps.
         """
+        self._state[2] = 0
         self._x = self._g = None
 
     @property
     def size(self) -> int:
         """Differences held."""
-        return len(self._dx)
+        return int(self._state[0]) if self._kernel is not None else len(self._dx)
+
+    def _compiled_step(self, x: Array, g: Array) -> Array:
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        g = np.ascontiguousarray(g, dtype=np.float64)
+        if self._last.shape[1] != g.size:
+            self._last = np.zeros((2, g.size))
+            self._ring = np.zeros((2, self.depth, g.size))
+            self._state[:] = 0
+        out = np.empty(g.size)
+        status = self._kernel(  # type: ignore[misc]
+            x, g, self._last, self._ring, self._slot_gram, self._state, self.max_growth, out
+        )
+        if status == 2:  # not trusted: the differences are forgotten, (x, g) kept
+            self._state[0] = self._state[1] = 0
+        return out
 
     def step(self, x: Array, g: Array) -> Array:
         """The mixed step at iterate ``x`` (n,) with plain step ``g`` (n,); records both.
@@ -73,6 +119,8 @@ class AndersonMixing:
         up to date: m dot products per step), with the directions of its eigenvalues below
         ``1e-14`` of the largest left out (``dG`` singular values below 1e-7 of the largest).
         """
+        if self._kernel is not None:
+            return self._compiled_step(x, g)
         if self._x is not None and self._g is not None:
             dg = g - self._g
             if len(self._dx) == self.depth:
