@@ -277,6 +277,24 @@ def _frames(rng, k):
     return q.swapaxes(1, 2)
 
 
+def test_compiled_and_numpy_frame_rotations_agree(monkeypatch):
+    """numba's rotation of the turned nodes' components and numpy's give the same vectors."""
+    pytest.importorskip("numba")
+    rng = np.random.default_rng(8)
+    n = 40
+    nodes = np.array([3, 11, 12, 39])
+    c = NodalConstraints(nodes, _frames(rng, 4), np.ones((4, 3), bool), np.zeros((4, 3)))
+    v = rng.standard_normal(3 * n)
+    compiled = c.to_local(v), c.to_global(v)
+    monkeypatch.setenv("NEEDLEPLAN_NUMBA", "0")
+    plain = c.to_local(v), c.to_global(v)
+    for a, b in zip(compiled, plain, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-15, atol=1e-15)
+    untouched = np.setdiff1d(np.arange(n), nodes)
+    kept = compiled[0].reshape(-1, 3)[untouched]
+    np.testing.assert_array_equal(kept, v.reshape(-1, 3)[untouched])
+
+
 def test_local_components_of_vectors_and_matrices_match_the_transformation():
     """``to_local``, ``to_global`` and ``local_matrix`` against ``T`` built explicitly: on an
     assembled tangent (node-blocky pattern: the in-place path) with a few turned nodes among

@@ -23,7 +23,8 @@ import json
 import numpy as np
 import scipy.sparse as sp
 from needleplan.fem import NeoHookean, pinned
-from needleplan.fem import _numba_anderson, _numba_elements, _numba_pinned
+from needleplan.fem import _numba_anderson, _numba_elements, _numba_frames, _numba_pinned
+from needleplan.fem.constraints import NodalConstraints
 from needleplan.fem.acceleration import AndersonMixing
 from needleplan.fem.nodal_volume import NodalVolumeAssembler
 from needleplan.mesh import _numba_walk
@@ -44,6 +45,8 @@ assert pinned.pinned_upper_values(L, None, None, keep, keep, upper) is not None
 mixing = AndersonMixing(2)
 for k in range(3):
     mixing.step(np.full(4, float(k)), np.full(4, 1.0 / (k + 1)))
+turned = NodalConstraints([1], np.eye(3)[[1, 2, 0]][None], np.ones((1, 3), bool), np.zeros((1, 3)))
+turned.to_global(turned.to_local(np.arange(9.0)))
 kernels = {
     "volume_measure": _numba_elements.volume_measure,
     "assemble_pressure": _numba_elements.assemble_pressure,
@@ -51,6 +54,7 @@ kernels = {
     "fill": _numba_pinned.fill,
     "walk": _numba_walk.walk,
     "anderson_step": _numba_anderson.anderson_step,
+    "rotate_nodes": _numba_frames.rotate_nodes,
 }
 print(json.dumps({
     name: [sum(k.stats.cache_hits.values()), sum(k.stats.cache_misses.values())]

@@ -8,12 +8,15 @@ normal to the needle axis prescribed and the axial one free (slipping) or all th
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
+
+from needleplan._lazy import numba_kernels
 
 Array = NDArray[np.float64]
 
@@ -151,18 +154,27 @@ class NodalConstraints:
 
     def to_local(self, vec: Array) -> Array:
         """Node-major vector (3n,) in global components -> the same in local components."""
-        nodes, frames = self._turned
-        out = vec.reshape(-1, 3).copy()
-        if nodes.size:
-            out[nodes] = (frames @ out[nodes][:, :, None])[:, :, 0]
-        return out.reshape(-1)
+        return self._turn(vec, False)
 
     def to_global(self, vec: Array) -> Array:
         """Node-major vector (3n,) in local components -> global components."""
+        return self._turn(vec, True)
+
+    def _turn(self, vec: Array, transpose: bool) -> Array:
+        """A copy of ``vec`` (3n,), the turned nodes' components into (transpose: out of) frames.
+
+        Compiled when numba is installed (the same products, in the same order).
+        """
         nodes, frames = self._turned
+        kernel = _rotate_kernel() if nodes.size else None
+        if kernel is not None and vec.ndim == 1 and vec.dtype == np.float64:
+            out = np.empty_like(vec)
+            kernel(np.ascontiguousarray(vec), nodes, frames, transpose, out)
+            return out
         out = vec.reshape(-1, 3).copy()
         if nodes.size:
-            out[nodes] = (frames.swapaxes(1, 2) @ out[nodes][:, :, None])[:, :, 0]
+            R = frames.swapaxes(1, 2) if transpose else frames
+            out[nodes] = (R @ out[nodes][:, :, None])[:, :, 0]
         return out.reshape(-1)
 
     def local_matrix(self, K: sp.spmatrix) -> sp.csr_matrix:
@@ -192,6 +204,14 @@ class NodalConstraints:
             pos = first[:, None] + np.arange(3)
             data[pos] = (frames[which] @ data[pos][:, :, None])[:, :, 0]
         return A
+
+
+def _rotate_kernel():  # type: ignore[no-untyped-def]
+    """The compiled rotation (:mod:`needleplan.fem._numba_frames`), or None (numpy)."""
+    if os.environ.get("NEEDLEPLAN_NUMBA", "1") == "0":
+        return None
+    k = numba_kernels("needleplan.fem._numba_frames")
+    return None if k is None else k.rotate_nodes
 
 
 def _blocky_places(
