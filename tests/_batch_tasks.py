@@ -40,3 +40,8 @@ def die_once(arg):
 
 def fails(arg):
     raise ValueError(f"bad input {arg['n']}")
+
+
+def environment(arg):
+    """The worker's values of the environment variables named in ``arg["names"]``."""
+    return {name: os.environ.get(name) for name in arg["names"]}

@@ -71,6 +71,24 @@ def test_embedded_local_cluster_equals_serial(tmp_path):
     assert res == serial  # (the default size, one worker per CPU: tests/test_implant.py)
 
 
+def test_embedded_workers_get_one_thread_and_glibcs_own_heap_trimming(tmp_path, monkeypatch):
+    """The nannies spawn workers with one BLAS/OpenMP thread and without distributed's
+    MALLOC_TRIM_THRESHOLD_=65536 (which made an insertion 26 % slower: every freed array
+    went back to the system); a threshold the user configured is kept."""
+    import dask
+    import distributed  # noqa: F401 - its defaults in dask's configuration
+
+    from needleplan.batch.runner import worker_environ
+
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
+    names = ["MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"]
+    assert dask.config.get("distributed.nanny.pre-spawn-environ")["MALLOC_TRIM_THRESHOLD_"]
+    (seen,) = run_tasks([Task("env", bt.environment, {"names": names})], None, workers=1)
+    assert seen == {"MALLOC_TRIM_THRESHOLD_": None, **dict.fromkeys(names[1:], "1")}
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": 1 << 26}):
+        assert worker_environ()["MALLOC_TRIM_THRESHOLD_"] == str(1 << 26)
+
+
 def test_embedded_cluster_is_quiet_under_the_cli_logging():
     """The in-process scheduler logs at INFO; under the CLI's logging set-up (a root handler on
     stderr, level WARNING) none of it reaches the terminal, and the level is restored."""

@@ -138,7 +138,7 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
             yield client
         return
     n = workers or default_workers()
-    env = {f"distributed.nanny.pre-spawn-environ.{v}": "1" for v in _THREAD_VARS}
+    env = {"distributed.nanny.pre-spawn-environ": worker_environ()}
     # the embedded scheduler and nannies run in this process and log at INFO through
     # distributed's own handler; a run is quiet, so only errors while the cluster lives
     quiet = logging.getLogger("distributed")
@@ -149,6 +149,32 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
             yield client
     finally:
         quiet.setLevel(level)
+
+
+#: distributed's default ``MALLOC_TRIM_THRESHOLD_`` for the workers it spawns (bytes)
+_DASK_TRIM_DEFAULT = 65536
+
+
+def worker_environ() -> dict[str, str]:
+    """The environment the embedded cluster's nannies give the worker processes they spawn.
+
+    distributed's ``pre-spawn-environ`` with one BLAS/OpenMP thread per worker, and without
+    its default ``MALLOC_TRIM_THRESHOLD_=65536``: that makes glibc return every freed block
+    over 64 KiB to the system (and fixes its mmap threshold), so a needle insertion's array
+    temporaries fault their pages in again at every allocation: a paper's-resolution plan
+    ran 26 % slower in a process started with it (5.13 -> 6.45 s), and 30 % slower on a
+    one-worker cluster than serially. glibc's own adaptive thresholds apply instead. A value
+    the user configured (other than that default) is kept.
+    """
+    import dask
+    import distributed  # noqa: F401 - its defaults in dask's configuration
+
+    configured = dask.config.get("distributed.nanny.pre-spawn-environ", default={}) or {}
+    env = {str(k): str(v) for k, v in configured.items()}
+    if env.get("MALLOC_TRIM_THRESHOLD_") == str(_DASK_TRIM_DEFAULT):
+        del env["MALLOC_TRIM_THRESHOLD_"]
+    env.update({v: "1" for v in _THREAD_VARS})
+    return env
 
 
 @contextmanager
