@@ -556,7 +556,7 @@ def test_cost_based_renewal_of_the_kept_factor():
         NewtonOptions(refactor_flop_ratio=-1.0)
 
 
-def _needle_sequence(max_constraint_changes, solver="scipy"):
+def _needle_sequence(max_constraint_changes, solver="scipy", krylov=False):
     """A sheared block threaded by a needle-like set: each solve adds a node stuck in the
     needle's frame, lets an earlier one slip along the axis (turned frame, axial component
     free) and moves the stuck ones; solved by modified Newton with the kept factor carried
@@ -572,10 +572,12 @@ def _needle_sequence(max_constraint_changes, solver="scipy"):
     opt = NewtonOptions(
         rtol=1e-10, reuse_factorization=True, anderson_depth=5,
         max_constraint_changes=max_constraint_changes, linear_solver=solver,
+        krylov_iterations=40 if krylov else 0, krylov_single_precision=False,
     )
     u = None
     fact = None
     states, ref, facts = [], [], 0
+    gmres = 0
     for k in range(1, path.size + 1):
         on = path[:k]
         mask = np.ones((k, 3), dtype=bool)
@@ -588,20 +590,25 @@ def _needle_sequence(max_constraint_changes, solver="scipy"):
         fact = res.take_factorization()
         u = res.displacement
         facts += res.factorizations
+        gmres += res.krylov_iterations
         states.append(u)
         ref.append(solve_equilibrium(asm, cons, options=NewtonOptions(rtol=1e-10)).displacement)
+    if krylov:
+        assert gmres > 0  # the systems were solved by GMRES
     return states, facts, ref
 
 
-@pytest.mark.parametrize("solver", ["scipy", "pardiso"])
-def test_a_kept_factor_bordered_to_new_constraints_reaches_the_same_states(solver):
+@pytest.mark.parametrize(
+    ("solver", "krylov"), [("scipy", False), ("pardiso", False), ("scipy", True)]
+)
+def test_a_kept_factor_bordered_to_new_constraints_reaches_the_same_states(solver, krylov):
     """Nodes picked up, stuck and slipping in a turned frame at every solve: with bordering
-    (max_constraint_changes) the kept factor serves the changed sets, so the sequence needs
-    fewer factorizations than refactoring at every change, and reaches the direct Newton
-    states to the tolerance."""
+    (max_constraint_changes) the kept factor serves the changed sets, in modified Newton and
+    as GMRES's preconditioner, so the sequence needs fewer factorizations than refactoring at
+    every change, and reaches the direct Newton states to the tolerance."""
     _skip_unless_installed(solver)
-    bordered, facts_b, ref = _needle_sequence(48, solver)
-    plain, facts_p, _ = _needle_sequence(0, solver)
+    bordered, facts_b, ref = _needle_sequence(48, solver, krylov)
+    plain, facts_p, _ = _needle_sequence(0, solver, krylov)
     for a, b, r in zip(bordered, plain, ref, strict=True):
         np.testing.assert_allclose(a, r, atol=1e-7)
         np.testing.assert_allclose(b, r, atol=1e-7)

@@ -114,13 +114,14 @@ class NewtonOptions:
         Modified Newton solves with the corrected factor; GMRES is preconditioned by it (each
         new spring otherwise costs about one GMRES iteration per Newton iteration, and the
         spikes trigger refactorizations: 10 -> 6 on the 5k phantom with GMRES forced).
-    max_constraint_changes : with ``reuse_factorization`` and without GMRES, a kept factor
-        whose constrained set differs from the solve's at a few nodes (the nodal needle picks
-        up a node, a node sticks or slips) solves the new reduced system exactly for the
-        tangent it factored, by bordering (:class:`~needleplan.fem.bordered.BorderedSolve`:
-        one solve per removed or added direction, kept with the factor), as long as at most
-        this many directions changed since it was factored (0: off: refactor at every
-        change). The factor keeps its tangent for that.
+    max_constraint_changes : with ``reuse_factorization``, a kept factor whose constrained
+        set differs from the solve's at a few nodes (the nodal needle picks up a node, a node
+        sticks or slips) solves the new reduced system exactly for the tangent it factored,
+        by bordering (:class:`~needleplan.fem.bordered.BorderedSolve`: one solve per removed
+        or added direction, kept with the factor), as long as at most this many directions
+        changed since it was factored (0: off: refactor at every change). Modified Newton
+        solves with it; GMRES is preconditioned by it. The factor keeps its tangent for
+        that.
     refactor_flop_ratio : with ``reuse_factorization`` and without GMRES, also renew an aging
         kept factor before a solve when a fresh one is cheaper on average (0: off, only the
         ``reuse_max_ratio`` rule; None: the linear solver's ``refactor_flop_ratio`` attribute,
@@ -309,7 +310,7 @@ class _Increment:
         # single precision for the kept factor of modified Newton (see NewtonOptions)
         self.modified_single = options.modified_single_precision and self.modified
         self.fresh_single = False  # the last step came from a fresh single-precision factor
-        if self.fact is None and factorization is not None and self.modified:
+        if self.fact is None and factorization is not None and (self.modified or self.krylov):
             self.fact, self.bordered = self._bordered(factorization)
         if self.fact is not None and not self.krylov and self.fact.single:
             if not self.modified_single:  # a preconditioner cannot serve as a direct solver
@@ -457,7 +458,9 @@ class _Increment:
             solve = factorize_free(
                 self.opt.linear_solver, K_loc, self.free, parts, single, self.patterns
             )
-        keep = self.opt.max_constraint_changes > 0 and self.modified and parts is None
+        keep = (
+            self.opt.max_constraint_changes > 0 and (self.modified or self.krylov) and parts is None
+        )
         self.fact = Factorization(
             self.key,
             solve,
@@ -632,6 +635,8 @@ class _Increment:
             return np.zeros(self.asm.n_dofs)
         # the kept factor, corrected for the springs changed since it was factored
         solve = self.fact.solve if self.correction is None else self.correction[0]
+        if self.bordered is not None:  # the kept factor bordered to this constrained set
+            solve = self.bordered
         A = spla.LinearOperator((n_f, n_f), matvec=apply, dtype=np.float64)
         M = spla.LinearOperator((n_f, n_f), matvec=solve, dtype=np.float64)  # type: ignore[arg-type]
         count = [0]
