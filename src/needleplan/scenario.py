@@ -390,9 +390,9 @@ class SimulationConfig(_Model):
     # changed needle springs (embedded needle: stations born, stuck or released) instead of
     # letting it go stale (0: off); GMRES is preconditioned by the corrected factor
     newton_low_rank_terms: Annotated[int, Field(ge=0, le=1000)] = 64
-    # modified Newton: extend a kept factor exactly (bordering) to a constrained set changed
-    # in up to this many directions (nodal needle: nodes picked up, stuck or slipping)
-    # instead of refactoring at every change (0: off)
+    # modified Newton and GMRES: extend a kept factor exactly (bordering) to a constrained set
+    # changed in up to this many directions (nodal needle: nodes picked up, stuck or
+    # slipping) instead of refactoring at every change (0: off); GMRES is preconditioned by it
     newton_constraint_changes: Annotated[int, Field(ge=0, le=1000)] = 48
     # modified Newton: renew an aging kept factor when a fresh one is cheaper on average,
     # costing a factorization as its flops over this many times a solve's (0: off; unset:
