@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import importlib
+import os
 from collections.abc import Callable, Iterable
 from types import ModuleType
 from typing import Any
@@ -60,3 +61,15 @@ def numba_kernels(module: str) -> ModuleType | None:
     except ImportError:
         return None
     return importlib.import_module(module)
+
+
+def numba_kernel(module: str, name: str) -> Any:
+    """The compiled function ``name`` of ``module``, or None: numba missing, or switched off.
+
+    ``NEEDLEPLAN_NUMBA=0`` switches the compiled paths off; it is read at every call, so that a
+    change of the environment takes effect at once.
+    """
+    if os.environ.get("NEEDLEPLAN_NUMBA", "1") == "0":
+        return None
+    kernels = numba_kernels(module)
+    return None if kernels is None else getattr(kernels, name)

@@ -17,22 +17,12 @@ extra residual or solve.
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 from numpy.typing import NDArray
 
-from needleplan._lazy import numba_kernels
+from needleplan._lazy import numba_kernel
 
 Array = NDArray[np.float64]
-
-
-def _compiled_step():  # type: ignore[no-untyped-def]
-    """The compiled Anderson step (:mod:`needleplan.fem._numba_anderson`), or None (numpy)."""
-    if os.environ.get("NEEDLEPLAN_NUMBA", "1") == "0":
-        return None
-    k = numba_kernels("needleplan.fem._numba_anderson")
-    return None if k is None else k.anderson_step
 
 
 class AndersonMixing:
@@ -57,7 +47,11 @@ class AndersonMixing:
             raise ValueError("depth must be >= 1")
         self.depth = int(depth)
         self.max_growth = float(max_growth)
-        self._kernel = _compiled_step() if compiled is not False else None
+        self._kernel = (
+            numba_kernel("needleplan.fem._numba_anderson", "anderson_step")
+            if compiled is not False
+            else None
+        )
         if compiled and self._kernel is None:
             raise ImportError(
                 "the compiled Anderson step needs numba: pip install 'needleplan[fast]'"

@@ -145,7 +145,8 @@ class BorderedSolve:
         self.base, self.K, self.new = base, tangent, new
         self.single = bool(getattr(base, "single", False))
         n_dofs = tangent.shape[0]
-        free0, free1 = _free(old, n_dofs), _free(new, n_dofs)
+        free0, free1 = old.free_dofs(n_dofs), new.free_dofs(n_dofs)
+        self.pd1 = new.prescribed_dofs()
         self.free1 = free1
         self.n1 = free1.size
         self.ok = False
@@ -239,12 +240,6 @@ class BorderedSolve:
     def prescribed_columns(self, gap: Array) -> Array:
         """``(T1^T K T1)[free1, prescribed1] @ gap`` (n_1,): the response to prescribed values."""
         full = np.zeros(self.K.shape[0])
-        full[self.new.prescribed_dofs()] = gap  # gap is aligned with them
+        full[self.pd1] = gap  # gap is aligned with them
         return self.new.to_local(self.K @ self.new.to_global(full))[self.free1]
 
-
-def _free(c: NodalConstraints, n_dofs: int) -> NDArray[np.int64]:
-    """The free local dofs (sorted) of a constraint set on n_dofs dofs."""
-    mask = np.ones(n_dofs, dtype=bool)
-    mask[c.prescribed_dofs()] = False
-    return np.flatnonzero(mask)

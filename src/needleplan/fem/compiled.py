@@ -36,6 +36,8 @@ from needleplan._lazy import numba_kernels
 from needleplan.fem.materials import LinearElastic, NeoHookean, _check_positive
 
 Array = NDArray[np.float64]
+
+
 def numba_available() -> bool:
     """Whether numba is importable (the kernel compiles on first use)."""
     try:

@@ -8,7 +8,6 @@ normal to the needle axis prescribed and the axial one free (slipping) or all th
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -16,7 +15,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from needleplan._lazy import numba_kernels
+from needleplan._lazy import numba_kernel
 
 Array = NDArray[np.float64]
 
@@ -148,6 +147,12 @@ class NodalConstraints:
         dofs = 3 * self.nodes[:, None] + np.arange(3)
         return dofs[self.prescribed]
 
+    def free_dofs(self, n_dofs: int) -> NDArray[np.int64]:
+        """Indices (f,) of the local dofs not prescribed, ascending, of ``n_dofs`` in all."""
+        mask = np.ones(n_dofs, dtype=bool)
+        mask[self.prescribed_dofs()] = False
+        return np.flatnonzero(mask)
+
     def prescribed_values(self) -> Array:
         """Prescribed local values (p,) mm, aligned with ``prescribed_dofs()``."""
         return self.values[self.prescribed]
@@ -166,7 +171,9 @@ class NodalConstraints:
         Compiled when numba is installed (the same products, in the same order).
         """
         nodes, frames = self._turned
-        kernel = _rotate_kernel() if nodes.size else None
+        kernel = None
+        if nodes.size:
+            kernel = numba_kernel("needleplan.fem._numba_frames", "rotate_nodes")
         if kernel is not None and vec.ndim == 1 and vec.dtype == np.float64:
             out = np.empty_like(vec)
             kernel(np.ascontiguousarray(vec), nodes, frames, transpose, out)
@@ -204,14 +211,6 @@ class NodalConstraints:
             pos = first[:, None] + np.arange(3)
             data[pos] = (frames[which] @ data[pos][:, :, None])[:, :, 0]
         return A
-
-
-def _rotate_kernel():  # type: ignore[no-untyped-def]
-    """The compiled rotation (:mod:`needleplan.fem._numba_frames`), or None (numpy)."""
-    if os.environ.get("NEEDLEPLAN_NUMBA", "1") == "0":
-        return None
-    k = numba_kernels("needleplan.fem._numba_frames")
-    return None if k is None else k.rotate_nodes
 
 
 def _blocky_places(

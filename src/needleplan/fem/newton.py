@@ -289,9 +289,7 @@ class _Increment:
         self.rotated = constraints.rotated  # some constrained frames are turned
         self._T: sp.csr_matrix | None = None  # their transformation, built when first needed
         self.pd = constraints.prescribed_dofs()
-        mask = np.ones(n_dofs, dtype=bool)
-        mask[self.pd] = False
-        self.free = np.flatnonzero(mask)
+        self.free = constraints.free_dofs(n_dofs)
         self.key = b"".join(
             [self.pd.tobytes(), constraints.nodes.tobytes(), constraints.frames.tobytes()]
         )

@@ -20,7 +20,6 @@ scipy path does that). The compiled pass is :mod:`needleplan.fem._numba_pinned`.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -28,7 +27,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from needleplan._lazy import numba_kernels
+from needleplan._lazy import numba_kernel
 
 Array = NDArray[np.float64]
 
@@ -117,10 +116,7 @@ def symmetric_by_probe(A: sp.csr_matrix) -> bool:
 
 def _kernel() -> Any:
     """The compiled pass, or None (numba missing, or switched off)."""
-    if os.environ.get("NEEDLEPLAN_NUMBA", "1") == "0":
-        return None
-    k = numba_kernels("needleplan.fem._numba_pinned")
-    return None if k is None else k.fill
+    return numba_kernel("needleplan.fem._numba_pinned", "fill")
 
 
 def available() -> bool:

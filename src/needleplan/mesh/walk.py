@@ -24,6 +24,7 @@ from needleplan._lazy import numba_kernels
 
 __all__ = ["barycentric_from_inverse", "walk_to_points"]
 
+
 def barycentric_from_inverse(
     inv: NDArray[np.float64], origin: NDArray[np.float64], points: NDArray[np.float64]
 ) -> NDArray[np.float64]:
