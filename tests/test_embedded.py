@@ -137,6 +137,42 @@ def test_summed_csr_is_scipys_coo_conversion():
     assert empty.nnz == 0 and empty.shape == (3, 4)
 
 
+def test_compiled_weight_rows_are_the_numpy_weights_to_the_bit(problem, monkeypatch):
+    """The compiled pass from located points to CSR rows gives the numpy path's arrays exactly
+    (values summed in numpy's order), for balls inside, across the surface and on an edge."""
+    pytest.importorskip("numba")
+    import needleplan.fem.mollifier as mollifier
+
+    mesh = problem.tissue.mesh
+    loc = PointLocator(mesh.nodes, mesh.tets)
+    rng = np.random.default_rng(3)
+    lo, hi = mesh.nodes.min(axis=0), mesh.nodes.max(axis=0)
+    centres = np.vstack(
+        [lo + (hi - lo) * rng.uniform(0.1, 0.9, size=(6, 3)), [lo[0], 30.0, 25.0], lo + 0.5]
+    )
+    compiled = mollified_weights_for_radii(loc, centres, (5.0, 0.635, 2.0), mesh.n_nodes)
+    monkeypatch.setattr(mollifier, "numba_kernel", lambda *a: None)
+    plain = mollified_weights_for_radii(loc, centres, (5.0, 0.635, 2.0), mesh.n_nodes)
+    for W, V in zip(compiled, plain, strict=True):
+        for name in ("data", "indices", "indptr"):
+            a, b = getattr(W, name), getattr(V, name)
+            assert a.dtype == b.dtype and np.array_equal(a, b)
+        assert W.has_canonical_format and W.shape == V.shape
+
+
+def test_pairwise_sum_is_numpys_summation_order():
+    """numpy sums a run of n terms pairwise (blocks of eight sums up to 128 terms, halves
+    above); the compiled copy of that order gives np.sum's and np.add.reduceat's bits."""
+    pytest.importorskip("numba")
+    from needleplan.fem._numba_mollifier import pairwise_sum
+
+    rng = np.random.default_rng(5)
+    for n in [*range(1, 40), 127, 128, 129, 255, 256, 257, 1000, 1031, 4100]:
+        v = rng.normal(size=n) * 10.0 ** rng.uniform(-6, 6, size=n)
+        assert pairwise_sum(v, 0, n) == np.sum(v)
+        assert v[0] + pairwise_sum(v, 1, n - 1) == np.add.reduceat(v, [0])[0]
+
+
 def test_stacked_rows_is_scipys_vstack():
     import scipy.sparse as sp
 

@@ -24,8 +24,10 @@ import numpy as np
 import scipy.sparse as sp
 from needleplan.fem import NeoHookean, pinned
 from needleplan.fem import _numba_anderson, _numba_elements, _numba_frames, _numba_pinned
+from needleplan.fem import _numba_mollifier
 from needleplan.fem.constraints import NodalConstraints
 from needleplan.fem.acceleration import AndersonMixing
+from needleplan.fem.mollifier import mollified_weights
 from needleplan.fem.nodal_volume import NodalVolumeAssembler
 from needleplan.mesh import _numba_walk
 from needleplan.mesh.locate import PointLocator
@@ -38,6 +40,7 @@ asm.internal_force(u)  # the volume measure, the averaged pressure and the eleme
 locator = PointLocator(mesh)
 centroids = mesh.nodes[mesh.tets].mean(axis=1)
 locator.locate_from(centroids[:5], np.arange(5)[::-1].copy())  # walks
+mollified_weights(locator, centroids[:2], 5.0, mesh.n_nodes)  # the weight rows
 L = sp.identity(4, format="csr") * 2.0
 upper = pinned.upper_pattern(L)
 keep = np.arange(4, dtype=np.int64)
@@ -55,6 +58,7 @@ kernels = {
     "walk": _numba_walk.walk,
     "anderson_step": _numba_anderson.anderson_step,
     "rotate_nodes": _numba_frames.rotate_nodes,
+    "weight_rows": _numba_mollifier.weight_rows,
 }
 print(json.dumps({
     name: [sum(k.stats.cache_hits.values()), sum(k.stats.cache_misses.values())]

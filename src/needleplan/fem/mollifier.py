@@ -23,6 +23,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from needleplan._lazy import numba_kernel
 from needleplan.mesh.locate import PointLocator
 
 Array = NDArray[np.float64]
@@ -109,12 +110,29 @@ def mollified_weights_for_radii(
         if np.any(row_sum <= 0):
             bad = int(np.flatnonzero(row_sum <= 0)[0])
             raise ValueError(f"point {c[bad].tolist()} mm: its whole ball lies outside the tissue")
+        kernel = numba_kernel("needleplan.fem._numba_mollifier", "weight_rows")
+        if kernel is not None:  # the same matrix to the bit, in one compiled pass
+            indptr, indices, data = kernel(elem, bary, inside, qw, row_sum, locator.tets)
+            out.append(_canonical_csr(data, indices, indptr, (c.shape[0], n_nodes)))
+            continue
         weight = weight / np.repeat(row_sum, q)
         rows = np.repeat(np.arange(c.shape[0]), 4 * q)
         cols = locator.tets[elem].reshape(-1)
         vals = (bary * weight[:, None]).reshape(-1)
         keep = vals != 0.0
         out.append(summed_csr(rows[keep], cols[keep], vals[keep], (c.shape[0], n_nodes)))
+    return out
+
+
+def _canonical_csr(
+    data: Array, indices: NDArray[np.int64], indptr: NDArray[np.int64], shape: tuple[int, int]
+) -> sp.csr_matrix:
+    """The CSR matrix of canonical arrays (sorted, no duplicates), indices as summed_csr's."""
+    index_dtype = np.int32 if max(shape[1], data.size) < 2**31 - 1 else np.int64
+    out = sp.csr_matrix(
+        (data, indices.astype(index_dtype), indptr.astype(index_dtype)), shape=shape
+    )
+    out.has_canonical_format = True
     return out
 
 
