@@ -39,6 +39,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from needleplan.fem.augmented import AugmentedAssembler
+from needleplan.fem.compressed import csc_from_arrays, index_dtype, transposed
 from needleplan.fem.lowrank import LowRankTerms, select_columns
 from needleplan.fem.memo import LastEvaluation
 from needleplan.fem.mollifier import (
@@ -243,7 +244,7 @@ class EmbeddedInsertion(RunState):
         for q, (weights, vector) in enumerate(
             ((W_new, self.v), (Wn_new, self.normal_basis[:, 0]), (Wn_new, self.normal_basis[:, 1]))
         ):
-            w = sp.csr_matrix(weights)
+            w = weights if weights.format == "csr" else sp.csr_matrix(weights)
             if not w.has_canonical_format:  # ascending nodes in each station's row
                 w = w.copy()
                 w.sum_duplicates()
@@ -259,13 +260,13 @@ class EmbeddedInsertion(RunState):
         counts = np.bincount(col, minlength=3 * k)
         indptr = np.concatenate([old.indptr, old.nnz + np.cumsum(counts)])
         indices = np.concatenate([old.indices, np.concatenate(rows)[order]])
-        self.spring_columns = sp.csc_matrix(
-            (
-                np.concatenate([old.data, np.concatenate(vals)[order]]),
-                indices.astype(old.indices.dtype),
-                indptr.astype(old.indptr.dtype),
-            ),
-            shape=(3 * self.n, old.shape[1] + 3 * k),
+        shape = (3 * self.n, old.shape[1] + 3 * k)
+        dtype = index_dtype(*shape, indices.size)
+        self.spring_columns = csc_from_arrays(
+            np.concatenate([old.data, np.concatenate(vals)[order]]),
+            indices.astype(dtype),
+            indptr.astype(dtype),
+            shape,
         )
         reference = np.column_stack(
             [(W_new @ self.X) @ self.v, (Wn_new @ self.X) @ self.normal_basis]
@@ -327,9 +328,9 @@ class EmbeddedInsertion(RunState):
             # friction (k,) N on the slipping stations, zero on the others (one product with
             # the whole W^T instead of a row selection)
             fr = np.where(slip, self.law.kinetic_N_per_mm * shares * self.direction, 0.0)
-            forces += self.W.T @ (fr[:, None] * self.v[None, :])
+            forces += transposed(self.W) @ (fr[:, None] * self.v[None, :])
         if self.punctured and self.cut_weights is not None and self.law.cutting_N > 0:
-            forces += self.cut_weights.T @ (self.law.cutting_N * self.v[None, :])
+            forces += transposed(self.cut_weights) @ (self.law.cutting_N * self.v[None, :])
         return np.asarray(b), np.asarray(forces), LowRankTerms(keys, columns, weights)
 
     def shares(self, u: Array, depth: float) -> Array:

@@ -23,6 +23,8 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from needleplan.fem.compressed import csc_from_arrays, index_dtype, transposed
+
 Array = NDArray[np.float64]
 
 __all__ = ["CorrectedSolve", "LowRankTerms", "select_columns"]
@@ -57,11 +59,12 @@ def select_columns(*parts: tuple[sp.csc_matrix, NDArray[np.int64]]) -> sp.csc_ma
     length = np.concatenate(counts)
     indptr = np.zeros(length.size + 1, dtype=np.int64)
     np.cumsum(length, out=indptr[1:])
-    index_dtype = np.int32 if indptr[-1] < np.iinfo(np.int32).max and n_rows < 2**31 else np.int64
-    return sp.csc_matrix(
-        (np.concatenate(data), np.concatenate(indices).astype(index_dtype, copy=False),
-         indptr.astype(index_dtype, copy=False)),
-        shape=(n_rows, length.size),
+    dtype = index_dtype(n_rows, length.size, int(indptr[-1]))
+    return csc_from_arrays(
+        np.concatenate(data),
+        np.concatenate(indices).astype(dtype, copy=False),
+        indptr.astype(dtype, copy=False),
+        (n_rows, length.size),
     )
 
 
@@ -102,7 +105,8 @@ class LowRankTerms:
 
     @cached_property
     def _transposed(self) -> sp.csr_matrix:
-        return sp.csr_matrix(self.columns.T)
+        C = self.columns
+        return transposed(C if C.format == "csc" else sp.csc_matrix(C))
 
     def apply(self, x: Array) -> Array:
         """``A @ x`` (N,) from the terms, without assembling ``A``."""

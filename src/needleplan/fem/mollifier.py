@@ -24,6 +24,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from needleplan._lazy import numba_kernel
+from needleplan.fem.compressed import csr_from_arrays, index_dtype
 from needleplan.mesh.locate import PointLocator
 
 Array = NDArray[np.float64]
@@ -128,12 +129,8 @@ def _canonical_csr(
     data: Array, indices: NDArray[np.int64], indptr: NDArray[np.int64], shape: tuple[int, int]
 ) -> sp.csr_matrix:
     """The CSR matrix of canonical arrays (sorted, no duplicates), indices as summed_csr's."""
-    index_dtype = np.int32 if max(shape[1], data.size) < 2**31 - 1 else np.int64
-    out = sp.csr_matrix(
-        (data, indices.astype(index_dtype), indptr.astype(index_dtype)), shape=shape
-    )
-    out.has_canonical_format = True
-    return out
+    dtype = index_dtype(*shape, data.size)
+    return csr_from_arrays(data, indices.astype(dtype), indptr.astype(dtype), shape, True)
 
 
 def summed_csr(
@@ -158,12 +155,9 @@ def summed_csr(
         data = np.zeros(0)
     indptr = np.zeros(n_rows + 1, dtype=np.int64)
     np.cumsum(np.bincount(key // n_cols, minlength=n_rows), out=indptr[1:])
-    index_dtype = np.int32 if max(n_cols, key.size) < 2**31 - 1 else np.int64
-    out = sp.csr_matrix(
-        (data, (key % n_cols).astype(index_dtype), indptr.astype(index_dtype)), shape=shape
-    )
-    out.has_canonical_format = True  # sorted, no duplicates
-    return out
+    dtype = index_dtype(*shape, key.size)
+    # sorted, no duplicates
+    return csr_from_arrays(data, (key % n_cols).astype(dtype), indptr.astype(dtype), shape, True)
 
 
 def stacked_rows(top: sp.csr_matrix, bottom: sp.csr_matrix) -> sp.csr_matrix:
@@ -176,16 +170,15 @@ def stacked_rows(top: sp.csr_matrix, bottom: sp.csr_matrix) -> sp.csr_matrix:
     if top.shape[1] != bottom.shape[1]:
         raise ValueError(f"column counts differ: {top.shape} and {bottom.shape}")
     nnz = top.indptr[-1]
-    index_dtype = np.int32 if max(top.shape[1], nnz + bottom.indptr[-1]) < 2**31 - 1 else np.int64
-    out = sp.csr_matrix(
-        (
-            np.concatenate([top.data[:nnz], bottom.data[: bottom.indptr[-1]]]),
-            np.concatenate([top.indices[:nnz], bottom.indices[: bottom.indptr[-1]]]).astype(
-                index_dtype, copy=False
-            ),
-            np.concatenate([top.indptr, bottom.indptr[1:] + nnz]).astype(index_dtype, copy=False),
+    shape = (top.shape[0] + bottom.shape[0], top.shape[1])
+    dtype = index_dtype(*shape, nnz + bottom.indptr[-1])
+    out = csr_from_arrays(
+        np.concatenate([top.data[:nnz], bottom.data[: bottom.indptr[-1]]]),
+        np.concatenate([top.indices[:nnz], bottom.indices[: bottom.indptr[-1]]]).astype(
+            dtype, copy=False
         ),
-        shape=(top.shape[0] + bottom.shape[0], top.shape[1]),
+        np.concatenate([top.indptr, bottom.indptr[1:] + nnz]).astype(dtype, copy=False),
+        shape,
     )
     if top.has_canonical_format and bottom.has_canonical_format:
         out.has_canonical_format = True
