@@ -115,6 +115,11 @@ def test_a_corrected_factor_solves_the_changed_matrix_exactly():
     cols = np.c_[diff.columns.toarray(), more.columns.toarray()]
     CorrectedSolve(base, cols, np.r_[diff.weights, more.weights], keys, cache)
     assert calls == [1]
+    # the terms' columns as a sparse matrix (as Newton passes them): the same solve
+    sparse = CorrectedSolve(base, diff.columns, diff.weights, diff.keys, {})
+    assert sparse.ok and sp.issparse(sparse.columns)
+    np.testing.assert_allclose(sparse(b), np.linalg.solve(K1, b), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(sparse(b), corrected(b), rtol=1e-12, atol=1e-14)
 
 
 def test_selected_columns_are_scipys_column_slices_side_by_side():

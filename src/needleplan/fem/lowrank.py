@@ -134,26 +134,37 @@ class CorrectedSolve:
     """Solves with ``K0 + U S U^T`` through a solve with ``K0`` (Woodbury).
 
     ``base`` solves ``K0`` on the free unknowns; ``columns`` (f, r) are the changed terms
-    restricted to them, ``weights`` (r,) their weights and ``keys`` their names, under which
-    ``cache`` keeps ``K0^-1 c`` (shared by the corrections of one factor). Built only when the
-    capacitance matrix ``S^-1 + U^T K0^-1 U`` is well conditioned (``ok``).
+    restricted to them (dense, or a scipy sparse matrix: a spring's column is nonzero on a few
+    dozen dofs, and the capacitance matrix then costs O(nnz r) instead of O(f r^2)),
+    ``weights`` (r,) their weights and ``keys`` their names, under which ``cache`` keeps
+    ``K0^-1 c`` (shared by the corrections of one factor). Built only when the capacitance
+    matrix ``S^-1 + U^T K0^-1 U`` is well conditioned (``ok``).
     """
 
     base: Callable[[Array], Array]
-    columns: Array
+    columns: Array | sp.spmatrix
     weights: Array
     keys: NDArray[np.int64]
     cache: dict[int, Array] = field(default_factory=dict)
     ok: bool = True
 
     def __post_init__(self) -> None:
-        missing = [j for j, k in enumerate(self.keys.tolist()) if k not in self.cache]
+        keys = self.keys.tolist()
+        missing = [j for j, k in enumerate(keys) if k not in self.cache]
+        sparse = sp.issparse(self.columns)
+        if sparse:
+            self.columns = sp.csc_matrix(self.columns)
         if missing:
-            Z_new = np.asarray(self.base(self.columns[:, missing])).reshape(-1, len(missing))
+            new = self.columns[:, missing]
+            rhs = new.toarray() if sparse else new
+            Z_new = np.asarray(self.base(rhs)).reshape(-1, len(missing))
             for i, j in enumerate(missing):
-                self.cache[int(self.keys[j])] = Z_new[:, i]
-        self.Z = np.stack([self.cache[int(k)] for k in self.keys], axis=1)
-        C = np.diag(1.0 / self.weights) + self.columns.T @ self.Z
+                self.cache[int(keys[j])] = Z_new[:, i]
+        self.Z = np.empty((self.columns.shape[0], len(keys)))
+        for j, k in enumerate(keys):
+            self.Z[:, j] = self.cache[k]
+        UtZ = transposed(self.columns) @ self.Z if sparse else self.columns.T @ self.Z
+        C = np.diag(1.0 / self.weights) + np.asarray(UtZ)
         C = 0.5 * (C + C.T)
         self.ok = bool(np.all(np.isfinite(C)))
         self.C_inv = np.zeros_like(C)
@@ -164,8 +175,9 @@ class CorrectedSolve:
             if self.ok:
                 self.C_inv = (V / lam) @ V.T
         self.single = bool(getattr(self.base, "single", False))
+        self._Ut = transposed(self.columns) if sparse else self.columns.T
 
     def __call__(self, b: Array) -> Array:
         """``(K0 + U S U^T)^-1 b`` for b (f,) or (f, k)."""
         y = np.asarray(self.base(b))
-        return y - self.Z @ (self.C_inv @ (self.columns.T @ y))
+        return y - self.Z @ (self.C_inv @ np.asarray(self._Ut @ y))

@@ -350,7 +350,7 @@ class _Increment:
         self.unsummed = self.mixed and bool(getattr(assembler, "condensed_tangent", False))
         self.history: list[float] = []
         # the kept factor corrected for the coupling terms changed since (None: as it is)
-        self.correction: tuple[CorrectedSolve, Array, Array] | None = None
+        self.correction: tuple[CorrectedSolve, sp.csr_matrix, Array] | None = None
         if self.fact is not None and (self.modified or self.krylov) and options.max_low_rank_terms:
             # modified Newton solves with the corrected factor; GMRES is preconditioned by it
             self.correction = self._low_rank_correction()
@@ -394,7 +394,7 @@ class _Increment:
         fact.last_bordered[self.key] = bordered
         return fact, bordered
 
-    def _low_rank_correction(self) -> tuple[CorrectedSolve, Array, Array] | None:
+    def _low_rank_correction(self) -> tuple[CorrectedSolve, sp.csr_matrix, Array] | None:
         """The kept factor's Woodbury correction for the assembler's changed low-rank terms.
 
         Returns the corrected solve on the free dofs and the changed terms' columns on the
@@ -410,7 +410,7 @@ class _Increment:
         if diff.rank == 0 or diff.rank > self.opt.max_low_rank_terms:
             return None
         U = diff.columns if not self.rotated else (self.transformation().T @ diff.columns)
-        U = np.asarray(U.toarray())  # (3n, r), r <= max_low_rank_terms: as dense as its use
+        U = sp.csr_matrix(U)  # (3n, r): each column nonzero on a few dozen dofs only
         corrected = CorrectedSolve(
             self.fact.solve,  # type: ignore[arg-type]
             U[self.free],
