@@ -5,7 +5,13 @@ import pytest
 import scipy.sparse as sp
 
 from needleplan.fem import compressed
-from needleplan.fem.compressed import csc_from_arrays, csr_from_arrays, index_dtype, transposed
+from needleplan.fem.compressed import (
+    csc_from_arrays,
+    csr_from_arrays,
+    index_dtype,
+    restricted_rows,
+    transposed,
+)
 
 
 def _random(fmt, shape, seed):
@@ -76,3 +82,19 @@ def test_a_layout_scipy_no_longer_has_falls_back_to_its_constructor(monkeypatch)
         np.testing.assert_array_equal(got.toarray(), dense)
     finally:
         compressed._builder.cache_clear()
+
+
+def test_restricted_rows_are_scipys_row_selection():
+    """Rows kept by their new positions: scipy's A[rows] (arrays and order), empty columns and
+    matrices without entries included."""
+    rng = np.random.default_rng(6)
+    for seed in range(60):
+        m, n = int(rng.integers(1, 30)), int(rng.integers(1, 10))
+        A = sp.random(m, n, density=rng.uniform(0.0, 0.5), format="csc", random_state=seed)
+        rows = np.flatnonzero(rng.uniform(size=m) < 0.6)
+        position = np.full(m, -1)
+        position[rows] = np.arange(rows.size)
+        got, want = restricted_rows(A, position, rows.size), A[rows]
+        assert got.shape == want.shape == (rows.size, n)
+        for name in ("data", "indices", "indptr"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name))

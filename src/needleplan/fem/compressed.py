@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 Array = NDArray[np.float64]
 Index = NDArray[np.integer]
 
-__all__ = ["csc_from_arrays", "csr_from_arrays", "index_dtype", "transposed"]
+__all__ = ["csc_from_arrays", "csr_from_arrays", "index_dtype", "restricted_rows", "transposed"]
 
 
 def index_dtype(*sizes: int) -> type[np.integer]:
@@ -109,3 +109,23 @@ def transposed(A: sp.csr_matrix | sp.csc_matrix) -> sp.csc_matrix | sp.csr_matri
     if A.format == "csc":
         return csr_from_arrays(A.data, A.indices, A.indptr, shape)
     raise ValueError(f"transposed needs a CSR or CSC matrix, got {A.format}")
+
+
+def restricted_rows(A: sp.csc_matrix, position: NDArray[np.int64], n_rows: int) -> sp.csc_matrix:
+    """The rows of the CSC matrix ``A`` kept by ``position`` (A's rows,): their new index, or -1.
+
+    ``A[rows]`` for the rows ``r`` with ``position[r] >= 0`` placed at ``position[r]``
+    (``n_rows`` of them), gathered from A's arrays in O(nnz): scipy's row indexing of a CSC
+    matrix converts it and costs about 0.1 ms at a needle step's sizes. The entries keep their
+    order, so increasing positions keep sorted columns sorted.
+    """
+    A = A if A.format == "csc" else sp.csc_matrix(A)
+    rows = position[A.indices]
+    keep = rows >= 0
+    column = np.repeat(np.arange(A.shape[1]), np.diff(A.indptr))
+    indptr = np.zeros(A.shape[1] + 1, dtype=np.int64)
+    np.cumsum(np.bincount(column[keep], minlength=A.shape[1]), out=indptr[1:])
+    dtype = index_dtype(n_rows, A.shape[1], int(indptr[-1]))
+    return csc_from_arrays(
+        A.data[keep], rows[keep].astype(dtype), indptr.astype(dtype), (n_rows, A.shape[1])
+    )

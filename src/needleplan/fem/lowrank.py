@@ -152,11 +152,13 @@ class CorrectedSolve:
         keys = self.keys.tolist()
         missing = [j for j, k in enumerate(keys) if k not in self.cache]
         sparse = sp.issparse(self.columns)
-        if sparse:
+        if sparse and self.columns.format != "csc":
             self.columns = sp.csc_matrix(self.columns)
         if missing:
-            new = self.columns[:, missing]
-            rhs = new.toarray() if sparse else new
+            if sparse:
+                rhs = select_columns((self.columns, np.asarray(missing))).toarray()
+            else:
+                rhs = self.columns[:, missing]
             Z_new = np.asarray(self.base(rhs)).reshape(-1, len(missing))
             for i, j in enumerate(missing):
                 self.cache[int(keys[j])] = Z_new[:, i]

@@ -26,6 +26,7 @@ from needleplan.errors import ConvergenceError, ElementInversionError, SolverErr
 from needleplan.fem.acceleration import AndersonMixing
 from needleplan.fem.assembly import Assembler
 from needleplan.fem.bordered import BorderedSolve
+from needleplan.fem.compressed import restricted_rows
 from needleplan.fem.condensed import (
     condensed_parts,
     force_and_tangent,
@@ -350,7 +351,7 @@ class _Increment:
         self.unsummed = self.mixed and bool(getattr(assembler, "condensed_tangent", False))
         self.history: list[float] = []
         # the kept factor corrected for the coupling terms changed since (None: as it is)
-        self.correction: tuple[CorrectedSolve, sp.csr_matrix, Array] | None = None
+        self.correction: tuple[CorrectedSolve, sp.csc_matrix, Array] | None = None
         if self.fact is not None and (self.modified or self.krylov) and options.max_low_rank_terms:
             # modified Newton solves with the corrected factor; GMRES is preconditioned by it
             self.correction = self._low_rank_correction()
@@ -394,7 +395,7 @@ class _Increment:
         fact.last_bordered[self.key] = bordered
         return fact, bordered
 
-    def _low_rank_correction(self) -> tuple[CorrectedSolve, sp.csr_matrix, Array] | None:
+    def _low_rank_correction(self) -> tuple[CorrectedSolve, sp.csc_matrix, Array] | None:
         """The kept factor's Woodbury correction for the assembler's changed low-rank terms.
 
         Returns the corrected solve on the free dofs and the changed terms' columns on the
@@ -410,17 +411,27 @@ class _Increment:
         if diff.rank == 0 or diff.rank > self.opt.max_low_rank_terms:
             return None
         U = diff.columns if not self.rotated else (self.transformation().T @ diff.columns)
-        U = sp.csr_matrix(U)  # (3n, r): each column nonzero on a few dozen dofs only
+        # (3n, r) sparse: each column is nonzero on a few dozen dofs only
+        free_pos, pd_pos = self._positions()
         corrected = CorrectedSolve(
             self.fact.solve,  # type: ignore[arg-type]
-            U[self.free],
+            restricted_rows(U, free_pos, self.free.size),
             diff.weights,
             diff.keys,
             self.fact.solved_terms,
         )
         if not corrected.ok:
             return None
-        return corrected, U[self.pd], diff.weights
+        return corrected, restricted_rows(U, pd_pos, self.pd.size), diff.weights
+
+    def _positions(self) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Each dof's index among the free dofs and among the prescribed ones (-1: not one)."""
+        n = self.asm.n_dofs
+        free_pos = np.full(n, -1, dtype=np.int64)
+        free_pos[self.free] = np.arange(self.free.size)
+        pd_pos = np.full(n, -1, dtype=np.int64)
+        pd_pos[self.pd] = np.arange(self.pd.size)
+        return free_pos, pd_pos
 
     def _solve_kept(self, rhs: Array) -> Array:
         """The kept factor's solve on the free dofs, corrected for changed terms if any."""
