@@ -7,6 +7,10 @@ of reference coordinates (mesh adaptation) only recomputes the shape-function gr
 
 from __future__ import annotations
 
+import weakref
+from collections.abc import Callable
+from typing import Any, TypeVar
+
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
@@ -17,6 +21,48 @@ from needleplan.fem.materials import Material, NeoHookean, jacobian
 from needleplan.fem.soa import ComponentMajor, deviatoric_forces
 
 Array = NDArray[np.float64]
+T = TypeVar("T")
+
+#: Largest connectivity (elements) whose patterns :func:`connectivity_cached` keeps: a
+#: pattern's COO map holds 144 int64 per element (64 MB here), while the set-up it saves
+#: matters only where an insertion takes a second or less.
+CACHED_ELEMENTS_MAX = 55_000
+
+_BY_CONNECTIVITY: dict[tuple[int, Any], tuple[weakref.ref, Any]] = {}
+
+
+def _read_only(value: Any) -> Any:
+    """``value`` with every array in it (nested tuples) made read-only."""
+    if isinstance(value, np.ndarray):
+        value.setflags(write=False)
+    elif isinstance(value, tuple):
+        for item in value:
+            _read_only(item)
+    return value
+
+
+def connectivity_cached(tets: NDArray[np.int64], key: Any, compute: Callable[[], T]) -> T:
+    """``compute()`` (a pure function of ``tets`` and ``key``), kept while ``tets`` lives.
+
+    The value's arrays are made read-only.
+
+    Every simulation on a mesh builds the same patterns from its connectivity (about 20 ms of
+    a 0.6 s insertion at the paper's resolution); a mesh's ``tets`` are read-only and own their
+    data (:class:`~needleplan.mesh.tetmesh.TetMesh`), so the same array object holds the same
+    connectivity for as long as it lives, and its patterns are computed once. Other arrays
+    (writable, or views) and connectivities above :data:`CACHED_ELEMENTS_MAX` elements are
+    computed every time.
+    """
+    t = tets
+    if t.flags.writeable or not t.flags.owndata or t.shape[0] > CACHED_ELEMENTS_MAX:
+        return compute()
+    k = (id(t), key)
+    hit = _BY_CONNECTIVITY.get(k)
+    if hit is not None and hit[0]() is t:
+        return hit[1]  # type: ignore[no-any-return]
+    value = _read_only(compute())
+    _BY_CONNECTIVITY[k] = (weakref.ref(t, lambda _, k=k: _BY_CONNECTIVITY.pop(k, None)), value)
+    return value
 
 #: Reference gradients dN_a/dxi_k of the four P1 shape functions, (4, 3).
 _DN_DXI = np.array([[-1.0, -1.0, -1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
@@ -141,8 +187,10 @@ class Assembler:
         m = self.tets.shape[0]
         dofs = (3 * self.tets[:, :, None] + np.arange(3)).reshape(m, 12)
         self.element_dofs = dofs
-        self._coo_to_csr, self._nnz, self._indices, self._indptr = block_csr_pattern(
-            self.tets, self.n_nodes
+        self._coo_to_csr, self._nnz, self._indices, self._indptr = connectivity_cached(
+            self.tets,
+            ("block_csr_pattern", self.n_nodes),
+            lambda: block_csr_pattern(self.tets, self.n_nodes),
         )
 
     def tangent_pattern(self) -> sp.csr_matrix:

@@ -28,11 +28,13 @@ nested-dissection ordering factor the sparser mixed (displacement-pressure) form
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from needleplan.fem.assembly import Assembler, csr_pattern
+from needleplan.fem.assembly import Assembler, connectivity_cached, csr_pattern
 from needleplan.fem.compiled import PressureKernels, pressure_kernels_for
 from needleplan.fem.condensed import CondensedParts, attach_parts
 from needleplan.fem.materials import Material, NeoHookean, isotropic_stiffness
@@ -82,16 +84,21 @@ class NodalVolumeAssembler(Assembler):
             raise ValueError(f"stabilization must lie in [0, 1], got {stabilization!r}")
         self.beta = beta
         self._zero = np.zeros_like(self.lam)
-        # groups: (node, material) pairs
-        _, material_id = np.unique(self.lam, return_inverse=True)
-        n_mat = int(material_id.max(initial=0)) + 1
-        keys = self.tets * n_mat + material_id[:, None]
-        group_keys, corner_group = np.unique(keys.ravel(), return_inverse=True)
-        self.corner_group = corner_group.reshape(self.tets.shape)  # (m, 4)
-        self.n_groups = int(group_keys.size)
+        # groups: (node, material) pairs, and the pattern of B: the connectivity's and the
+        # materials' (the same for every simulation on a mesh: computed once per mesh)
+        lam = np.ascontiguousarray(self.lam, dtype=np.float64)
+        (
+            self.corner_group,
+            self.n_groups,
+            self._b_map,
+            self._b_nnz,
+            self._b_indices,
+            self._b_indptr,
+        ) = connectivity_cached(
+            self.tets, ("nodal_volume_groups", lam.tobytes()), lambda: self._groups(lam)
+        )
         self.group_lam = np.zeros(self.n_groups)
         self.group_lam[self.corner_group] = self.lam[:, None]
-        self._build_b_pattern()
         self._group_volumes()
 
     def set_reference(self, nodes: Array, elements: NDArray[np.int64] | None = None) -> None:
@@ -106,14 +113,21 @@ class NodalVolumeAssembler(Assembler):
             self.corner_group.ravel(), weights=w, minlength=self.n_groups
         )
 
-    def _build_b_pattern(self) -> None:
-        # B[g, dof] = sum over corners (e, a) of group g of V_e / 4 * dtheta_e / du_dof
-        m = self.tets.shape[0]
-        rows = np.repeat(self.corner_group.reshape(m, 4), 12, axis=1).ravel()  # (m*4*12,)
+    def _groups(self, lam: Array) -> tuple[Any, ...]:
+        """Corner groups (m, 4), their number, and B's CSR pattern (map, nnz, indices, indptr).
+
+        A group is a (node, material) pair. B[g, dof] = sum over corners (e, a) of group g of
+        V_e / 4 * dtheta_e / du_dof.
+        """
+        _, material_id = np.unique(lam, return_inverse=True)
+        n_mat = int(material_id.max(initial=0)) + 1
+        keys = self.tets * n_mat + material_id[:, None]
+        group_keys, corner_group = np.unique(keys.ravel(), return_inverse=True)
+        corner_group = corner_group.reshape(self.tets.shape)
+        n_groups = int(group_keys.size)
+        rows = np.repeat(corner_group, 12, axis=1).ravel()  # (m*4*12,)
         cols = np.tile(self.element_dofs, (1, 4)).ravel()
-        self._b_map, self._b_nnz, self._b_indices, self._b_indptr = csr_pattern(
-            rows, cols, self.n_groups, self.n_dofs
-        )
+        return (corner_group, n_groups, *csr_pattern(rows, cols, n_groups, self.n_dofs))
 
     # ------------------------------------------------------------------ volumetric part
     def nodal_volume_change(self, u: Array) -> Array:
