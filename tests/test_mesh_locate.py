@@ -270,6 +270,36 @@ def test_the_compiled_walk_takes_the_numpy_walks_steps(phantom, locator):
         locator.locate_from(pts[:2], np.array([0, phantom.n_elements]))
 
 
+def test_the_compiled_displaced_location_gives_the_numpy_answers(phantom, monkeypatch):
+    """locate_displaced with seeds compiled (numba) and in numpy: the same outcomes, elements
+    and (to round-off) barycentrics, for points inside, outside and across the displaced
+    boundary, walks that leave the mesh included (those the numpy path finishes)."""
+    pytest.importorskip("numba")
+    import needleplan.mesh.locate as locate
+
+    X = phantom.nodes
+    c = X.mean(axis=0)
+    u = 6.0 * np.exp(-(((X - c) / 12.0) ** 2).sum(axis=1))[:, None] * np.array([0.0, 0.6, 0.8])
+    x = X + u
+    rng = np.random.default_rng(12)
+    lo, hi = x.min(axis=0) - 2.0, x.max(axis=0) + 2.0
+    pts = np.vstack([rng.uniform(lo, hi, (300, 3)), c + rng.normal(scale=4.0, size=(100, 3))])
+    seeds = rng.integers(0, phantom.n_elements, pts.shape[0])
+    compiled = PointLocator(phantom).locate_displaced(u, pts, seeds=seeds)
+    monkeypatch.setattr(locate, "numba_kernel", lambda *a: None)
+    plain = PointLocator(phantom).locate_displaced(u, pts, seeds=seeds)
+    np.testing.assert_array_equal(compiled[2], plain[2])
+    inside = plain[2]
+    assert 0 < inside.sum() < pts.shape[0]
+    # a point on a face shared by two elements may be found in either: compare positions
+    for el_, b_ in (compiled[:2], plain[:2]):
+        back = np.einsum("pa,pai->pi", b_[inside], x[phantom.tets[el_[inside]]])
+        np.testing.assert_allclose(back, pts[inside], rtol=0, atol=1e-9)
+    same = compiled[0] == plain[0]
+    assert same[inside].mean() > 0.99
+    np.testing.assert_allclose(compiled[1][same], plain[1][same], rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize("lazy", [False, True], ids=["eager", "lazy"])
 def test_a_locator_with_moved_nodes_is_the_one_built_for_the_moved_mesh(phantom, lazy):
     """``move_nodes`` (the paper's mesh adaptation moves a node at every relocation) updates

@@ -40,6 +40,7 @@ asm.internal_force(u)  # the volume measure, the averaged pressure and the eleme
 locator = PointLocator(mesh)
 centroids = mesh.nodes[mesh.tets].mean(axis=1)
 locator.locate_from(centroids[:5], np.arange(5)[::-1].copy())  # walks
+locator.locate_displaced(np.zeros_like(mesh.nodes), centroids[:3], seeds=np.arange(3))
 mollified_weights(locator, centroids[:2], 5.0, mesh.n_nodes)  # the weight rows
 L = sp.identity(4, format="csr") * 2.0
 upper = pinned.upper_pattern(L)
@@ -56,6 +57,7 @@ kernels = {
     "averaged_pressure": _numba_elements.averaged_pressure,
     "fill": _numba_pinned.fill,
     "walk": _numba_walk.walk,
+    "locate_displaced": _numba_walk.locate_displaced,
     "anderson_step": _numba_anderson.anderson_step,
     "rotate_nodes": _numba_frames.rotate_nodes,
     "weight_rows": _numba_mollifier.weight_rows,

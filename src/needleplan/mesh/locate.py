@@ -11,6 +11,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
+from needleplan._lazy import numba_kernel
 from needleplan.errors import InputError, PointOutsideMeshError
 from needleplan.mesh.tetmesh import _format_indices, face_keys
 from needleplan.mesh.walk import barycentric_from_inverse as _barycentric_from_inverse
@@ -440,9 +441,27 @@ class PointLocator:
         bary = np.zeros((n_p, 4))
         inside = np.zeros(n_p, dtype=bool)
         todo = np.flatnonzero(np.all(np.abs(p) < 1e150, axis=1))
-        guess = p[todo].copy()
         # where the walks start: the given seeds, then each guess's element (None: searches)
-        seeds = None if seeds is None else np.asarray(seeds, dtype=np.int64).reshape(-1)[todo]
+        seeds = None if seeds is None else np.asarray(seeds, dtype=np.int64).reshape(-1)
+        kernel = numba_kernel("needleplan.mesh._numba_walk", "locate_displaced")
+        if kernel is not None and seeds is not None and todo.size:
+            # the same iterations compiled, for the points whose walks stay in the mesh; the
+            # others below, as without it (barycentrics equal to round-off)
+            if seeds.shape[0] != n_p:
+                raise InputError(f"seeds must have shape ({n_p},), got {seeds.shape}")
+            if int(seeds.max()) >= self.n_elements:
+                raise InputError(f"seeds must be element indices below {self.n_elements}")
+            if not self._all_inverses:
+                self._inverses(np.arange(self.n_elements))
+                self._all_inverses = True
+            kernel(
+                self._inv, self._origin, self._neighbours, self.tets, self.nodes,
+                np.ascontiguousarray(u), np.ascontiguousarray(p), seeds, float(tol), 48,
+                max(0, int(iterations)), elements, bary, inside,
+            )
+            todo = todo[~inside[todo]]
+        guess = p[todo].copy()
+        seeds = None if seeds is None else seeds[todo]
         for _ in range(max(0, int(iterations))):
             if not todo.size:
                 break
