@@ -333,16 +333,23 @@ class EmbeddedInsertion(RunState):
             forces += transposed(self.cut_weights) @ (self.law.cutting_N * self.v[None, :])
         return np.asarray(b), np.asarray(forces), LowRankTerms(keys, columns, weights)
 
-    def shares(self, u: Array, depth: float) -> Array:
-        """Shares (k,) mm of the embedded length of the stations on the needle (0 off it)."""
+    def shares(self, u: Array, depth: float, xbar: Array | None = None) -> Array:
+        """Shares (k,) mm of the embedded length of the stations on the needle (0 off it).
+
+        ``xbar``: the stations' mean positions at ``u`` (:meth:`mean_positions`), if known.
+        """
         out = np.zeros(self.state.size)
         on = self.state != NodeState.FREE
-        out[on] = contact_lengths(self.axial(self.mean_positions(u))[on], depth)
+        xbar = self.mean_positions(u) if xbar is None else xbar
+        out[on] = contact_lengths(self.axial(xbar)[on], depth)
         return out
 
-    def station_forces(self, u: Array, depth: float) -> Array:
-        """Force (k, 3) N of the needle's springs on each station (zero for none)."""
-        xbar = self.mean_positions(u)
+    def station_forces(self, u: Array, depth: float, xbar: Array | None = None) -> Array:
+        """Force (k, 3) N of the needle's springs on each station (zero for none).
+
+        ``xbar``: the stations' mean positions at ``u`` (:meth:`mean_positions`), if known.
+        """
+        xbar = self.mean_positions(u) if xbar is None else xbar
         anchor = np.where(self.state == NodeState.TIP, depth, self.anchor)
         goal = self.p + anchor[:, None] * self.v
         gap = xbar - goal
@@ -410,9 +417,9 @@ class EmbeddedInsertion(RunState):
             self.u, reaction = eq.displacement.copy(), eq.reaction
             xbar = self.mean_positions(self.u)
             axial_now = self.axial(xbar)
-            shares = self.shares(self.u, depth)
+            shares = self.shares(self.u, depth, xbar)
             rel_slip = delta - (axial_now - start_axial)
-            spring = self.station_forces(self.u, depth)
+            spring = self.station_forces(self.u, depth, xbar)
             threshold = self.law.cutting_N if self.punctured else self.law.puncture_N
             # only the shares of stations that carry friction matter (the tip station's does not)
             rub = (self.state == NodeState.SLIP) | (self.state == NodeState.STUCK)
@@ -478,8 +485,8 @@ class EmbeddedInsertion(RunState):
                 st.max_state_iterations,
                 depth,
             )
-        spring = self.station_forces(self.u, depth)
-        axial_end = self.axial(self.mean_positions(self.u))
+        # the last pass's springs and positions: it left the states, anchors and u as they were
+        axial_end = axial_now
         if self.punctured:
             tip_force = self.law.cutting_N if self.cut_weights is not None else 0.0
             if withdrawing:
