@@ -3,8 +3,8 @@
 Runs the command in a fresh process for the baseline (pre-issue source tree first on
 ``PYTHONPATH``) and the current tree, ``--repeats`` times each (default 1: it takes minutes).
 Peak memory is the largest process of the run (the parent or one worker).
-``python benchmarks/bench_reproduce.py [--repeats 1] [--no-baseline]`` ->
-results/bench_reproduce.{json,md}
+``python benchmarks/bench_reproduce.py [--repeats 1] [--no-baseline | --baseline-rev REV]
+[--name NAME]`` -> results/NAME.{json,md} (NAME: bench_reproduce)
 """
 
 from __future__ import annotations
@@ -84,6 +84,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--no-baseline", action="store_true")
+    parser.add_argument("--baseline-rev", default=None,
+                        help="compare with this git revision's current command (same tasks, "
+                             "same arguments) instead of the issue's baseline " + BASELINE_REV)
+    parser.add_argument("--name", default="bench_reproduce", help="results file stem")
     parser.add_argument("--cases", default="defaults,same-work",
                         help="current runs: 'defaults' (every default task of today's "
                              "command), 'same-work' (the baseline's tasks and model)")
@@ -91,9 +95,14 @@ def main() -> None:
     info = machine()
     # the baseline's default was the paper's resolution; today's default is the band mesh, so
     # the current pipeline runs at the paper's resolution explicitly (one resolution)
-    cases = [] if args.no_baseline else [("baseline", f"baseline ({BASELINE_REV})",
-                                          export_revision(), [])]
     current = ["--set", "mesh.preset=paper", "--no-paper-resolution"]
+    if args.no_baseline:
+        cases = []
+    elif args.baseline_rev:  # a later revision: today's command, the same arguments
+        cases = [("baseline", f"revision {args.baseline_rev}, all its default tasks "
+                  "(mesh.preset=paper)", export_revision(args.baseline_rev), current)]
+    else:
+        cases = [("baseline", f"baseline ({BASELINE_REV})", export_revision(), [])]
     if "defaults" in args.cases:
         cases.append(("current", "current, all its default tasks (mesh.preset=paper)", None,
                       current))
@@ -122,11 +131,16 @@ def main() -> None:
         "",
         f"{info['date_utc']}, revision {info['revision']}, {info['cpus']} CPUs (load "
         f"{info['load_avg_1min']:.1f} at start), `--workers {args.workers}`; "
-        f"`python benchmarks/bench_reproduce.py {' '.join(sys.argv[1:])}`. The baseline "
-        "ran Nelder-Mead on sets 1, 5, 9, the paper's rule on 9 sets and the linear model; "
-        "today's command also runs the tight stop rule, the paper's rule as its own method and "
-        "six robustness insertions per plan, on the embedded model: only the same-work row's "
-        "ratio compares the same work.",
+        f"`python benchmarks/bench_reproduce.py {' '.join(sys.argv[1:])}`. "
+        + (
+            f"The first row is revision {args.baseline_rev} running the same command: the "
+            "ratios compare the same tasks."
+            if args.baseline_rev
+            else "The baseline ran Nelder-Mead on sets 1, 5, 9, the paper's rule on 9 sets and "
+            "the linear model; today's command also runs the tight stop rule, the paper's rule "
+            "as its own method and six robustness insertions per plan, on the embedded model: "
+            "only the same-work row's ratio compares the same work."
+        ),
         "",
         "| variant | median s | min s | max s | vs baseline | peak MiB (largest process) "
         "| simulations (9 sets, paper's method) | last errors mm |",
@@ -149,7 +163,7 @@ def main() -> None:
                 f"{run['task_time_s']:.1f} s of task time on {args.workers} workers in "
                 f"{run['wall_s']:.1f} s (parallel efficiency {run['parallel_efficiency']:.2f})"
             )
-    write_results("bench_reproduce", {"machine": info, "rows": rows}, md)
+    write_results(args.name, {"machine": info, "rows": rows}, md)
     print("\n".join(md))
 
 
