@@ -5,6 +5,7 @@ import gc
 import numpy as np
 import pytest
 
+from needleplan import _arraycache
 from needleplan.fem import assembly
 from needleplan.fem.assembly import block_csr_pattern, connectivity_cached
 from needleplan.fem.materials import NeoHookean
@@ -50,10 +51,10 @@ def test_an_entry_goes_with_its_connectivity(mesh):
     tets.setflags(write=False)
     connectivity_cached(tets, "gone", lambda: (np.arange(3),))
     key = (id(tets), "gone")
-    assert key in assembly._BY_CONNECTIVITY
+    assert key in _arraycache._VALUES
     del tets
     gc.collect()
-    assert key not in assembly._BY_CONNECTIVITY
+    assert key not in _arraycache._VALUES
 
 
 def test_assemblers_on_one_mesh_share_patterns_and_give_the_same_forces(mesh):

@@ -57,7 +57,7 @@ from needleplan.insertion import (
     StepState,
     Tissue,
 )
-from needleplan.mesh.locate import PointLocator
+from needleplan.mesh.locate import shared_locator
 from needleplan.needle.friction import NodeState, StickSlipLaw, next_states
 from needleplan.needle.pose import NeedlePose
 
@@ -109,7 +109,8 @@ class EmbeddedInsertion(RunState):
         self.P_axial = np.outer(self.v, self.v)
         self.spacing = settings.station_spacing_mm
         self.k_station = settings.contact_stiffness_N_per_mm2 * self.spacing
-        self.reference_locator = PointLocator(self.X, self.tets)
+        # the mesh's own locator (shared by every simulation on it: X is never moved here)
+        self.reference_locator = shared_locator(tissue.mesh.nodes, self.tets)
         # stations
         self.W = sp.csr_matrix((0, self.n))  # axial weights (ball of the contact radius)
         self.Wn = self.W  # normal weights (ball of the normal radius; W itself if the same)

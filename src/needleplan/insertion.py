@@ -277,14 +277,16 @@ class RunState:
         self.n = mesh.n_nodes
         self.u = np.zeros((self.n, 3))
         self.f = np.zeros((self.n, 3))  # dead loads of the last converged state
+        # from the mesh's own (read-only) nodes: what depends on them alone is computed once
+        # per mesh (the assembler keeps its own copy of the reference coordinates)
         self.asm = make_assembler(
-            self.X, self.tets, tissue.material, tissue.element, tissue.stabilization
+            mesh.nodes, self.tets, tissue.material, tissue.element, tissue.stabilization
         )
         self.p = pose.insertion_point
         self.v = pose.direction
         self.supports = tissue.support_constraints()
         self.targets = MaterialPoints(targets)
-        self.targets.locate(self.X, self.tets)
+        self.targets.locate(mesh.nodes, self.tets)
         self.punctured = False
         self.puncture_depth: float | None = None
         self.factorization: Any = None  # reduced tangent factorization, reused between solves

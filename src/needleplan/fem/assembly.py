@@ -7,7 +7,6 @@ of reference coordinates (mesh adaptation) only recomputes the shape-function gr
 
 from __future__ import annotations
 
-import weakref
 from collections.abc import Callable
 from typing import Any, TypeVar
 
@@ -15,6 +14,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from needleplan._arraycache import cached_on_arrays
 from needleplan.errors import MeshError
 from needleplan.fem.compiled import kernel_for
 from needleplan.fem.materials import Material, NeoHookean, jacobian
@@ -28,41 +28,22 @@ T = TypeVar("T")
 #: matters only where an insertion takes a second or less.
 CACHED_ELEMENTS_MAX = 55_000
 
-_BY_CONNECTIVITY: dict[tuple[int, Any], tuple[weakref.ref, Any]] = {}
 
+def connectivity_cached(
+    tets: NDArray[np.int64], key: Any, compute: Callable[[], T], nodes: Array | None = None
+) -> T:
+    """``compute()`` (a pure function of ``tets``, ``key`` and ``nodes``), kept while they live.
 
-def _read_only(value: Any) -> Any:
-    """``value`` with every array in it (nested tuples) made read-only."""
-    if isinstance(value, np.ndarray):
-        value.setflags(write=False)
-    elif isinstance(value, tuple):
-        for item in value:
-            _read_only(item)
-    return value
-
-
-def connectivity_cached(tets: NDArray[np.int64], key: Any, compute: Callable[[], T]) -> T:
-    """``compute()`` (a pure function of ``tets`` and ``key``), kept while ``tets`` lives.
-
-    The value's arrays are made read-only.
-
-    Every simulation on a mesh builds the same patterns from its connectivity (about 20 ms of
-    a 0.6 s insertion at the paper's resolution); a mesh's ``tets`` are read-only and own their
-    data (:class:`~needleplan.mesh.tetmesh.TetMesh`), so the same array object holds the same
-    connectivity for as long as it lives, and its patterns are computed once. Other arrays
-    (writable, or views) and connectivities above :data:`CACHED_ELEMENTS_MAX` elements are
-    computed every time.
+    The value's arrays are made read-only. Every simulation on a mesh builds the same patterns
+    from its connectivity (about 20 ms of a 0.6 s insertion at the paper's resolution): a
+    mesh's ``tets`` are read-only and own their data, so they are computed once per mesh
+    (:func:`needleplan._arraycache.cached_on_arrays`). Other arrays (writable, or views) and
+    connectivities above :data:`CACHED_ELEMENTS_MAX` elements are computed every time.
     """
-    t = tets
-    if t.flags.writeable or not t.flags.owndata or t.shape[0] > CACHED_ELEMENTS_MAX:
+    if tets.shape[0] > CACHED_ELEMENTS_MAX:
         return compute()
-    k = (id(t), key)
-    hit = _BY_CONNECTIVITY.get(k)
-    if hit is not None and hit[0]() is t:
-        return hit[1]  # type: ignore[no-any-return]
-    value = _read_only(compute())
-    _BY_CONNECTIVITY[k] = (weakref.ref(t, lambda _, k=k: _BY_CONNECTIVITY.pop(k, None)), value)
-    return value
+    return cached_on_arrays((tets,) if nodes is None else (tets, nodes), key, compute)
+
 
 #: Reference gradients dN_a/dxi_k of the four P1 shape functions, (4, 3).
 _DN_DXI = np.array([[-1.0, -1.0, -1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
@@ -169,7 +150,14 @@ class Assembler:
         """
         self.reference_nodes = np.array(nodes, dtype=np.float64)
         if elements is None or not hasattr(self, "G"):
-            self.G, self.V = shape_gradients(self.reference_nodes, self.tets)
+            # a mesh's own (read-only) nodes: computed once per mesh
+            given = nodes if isinstance(nodes, np.ndarray) else self.reference_nodes
+            self.G, self.V = connectivity_cached(
+                self.tets,
+                "shape_gradients",
+                lambda: shape_gradients(self.reference_nodes, self.tets),
+                given,
+            )
         else:
             el = np.asarray(elements, dtype=np.int64).reshape(-1)
             G, V = self.G.copy(), self.V.copy()  # new arrays: earlier holders keep theirs

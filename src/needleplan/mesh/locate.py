@@ -11,13 +11,20 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
+from needleplan._arraycache import cacheable, cached_on_arrays
 from needleplan._lazy import numba_kernel
 from needleplan.errors import InputError, PointOutsideMeshError
 from needleplan.mesh.tetmesh import _format_indices, face_keys
 from needleplan.mesh.walk import barycentric_from_inverse as _barycentric_from_inverse
 from needleplan.mesh.walk import walk_to_points
 
-__all__ = ["PointLocator", "PointOutsideMeshError", "barycentric_coordinates", "interpolate"]
+__all__ = [
+    "PointLocator",
+    "PointOutsideMeshError",
+    "barycentric_coordinates",
+    "interpolate",
+    "shared_locator",
+]
 
 
 def _as_points(points: ArrayLike) -> NDArray[np.float64]:
@@ -62,6 +69,26 @@ def face_neighbours(tets: NDArray[np.int64]) -> NDArray[np.int64]:
     a, b = order[pair], order[pair + 1]
     out[a], out[b] = b // 4, a // 4
     return out.reshape(m, 4)
+
+
+def shared_locator(nodes: NDArray[np.float64], tets: NDArray[np.int64]) -> PointLocator:
+    """The (eager) :class:`PointLocator` of a mesh's own arrays, built once while they live.
+
+    Every simulation on a mesh locates its targets, its needle's path and its stations in the
+    reference mesh; a mesh's nodes and tets are read-only, so one locator serves them all
+    (:func:`needleplan._arraycache.cached_on_arrays`; its lazily built parts, such as the face
+    neighbours, are computed once too). Its nodes cannot move
+    (:meth:`PointLocator.move_nodes` raises). Writable arrays, or views, get a new locator.
+    """
+    if not (cacheable(nodes) and cacheable(tets)):
+        return PointLocator(nodes, tets)
+
+    def build() -> PointLocator:
+        loc = PointLocator(nodes, tets)
+        loc._shared = True
+        return loc
+
+    return cached_on_arrays((nodes, tets), "PointLocator", build, freeze=False)
 
 
 def barycentric_coordinates(
@@ -209,6 +236,7 @@ class PointLocator:
         self._neighbours_value: NDArray[np.int64] | None = None
         self._all_inverses = not lazy  # every element's inverse computed
         self._tree_value: cKDTree | None = None if lazy else cKDTree(self._centroids)
+        self._shared = False  # one of shared_locator's: its nodes never move
 
     def move_nodes(self, nodes: ArrayLike, positions: ArrayLike) -> None:
         """Move ``nodes`` (k,) to ``positions`` (k, 3) mm, updating only what they touch.
@@ -219,6 +247,11 @@ class PointLocator:
         moves one node per relocation; a fresh locator inverts every element). The nodes
         array is the locator's own copy (the caller's is not written).
         """
+        if self._shared:
+            raise RuntimeError(
+                "a shared locator (shared_locator) serves every simulation on its mesh: its "
+                "nodes cannot move; build a PointLocator of a copy of the nodes instead"
+            )
         idx = np.asarray(nodes, dtype=np.int64).reshape(-1)
         pos = np.asarray(positions, dtype=np.float64).reshape(idx.size, 3)
         if not self._owns_nodes:

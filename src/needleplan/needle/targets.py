@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from needleplan.errors import InsertionError, NeedlePathError
-from needleplan.mesh.locate import PointLocator, PointOutsideMeshError
+from needleplan.mesh.locate import PointLocator, PointOutsideMeshError, shared_locator
 
 Array = NDArray[np.float64]
 
@@ -42,7 +42,7 @@ class MaterialPoints:
         if len(self) == 0:
             return
         try:
-            self.elements, self.bary = PointLocator(reference_nodes, tets).locate(
+            self.elements, self.bary = shared_locator(reference_nodes, tets).locate(
                 self.reference, strict=True, tol=1e-9
             )
         except PointOutsideMeshError as exc:
