@@ -46,6 +46,19 @@ def test_writable_or_large_connectivities_are_computed_every_time(mesh, monkeypa
     assert calls == [1, 1, 1, 1]
 
 
+def test_a_value_holding_its_keys_memory_is_not_kept(mesh):
+    """A value that refers to the arrays it is keyed on would keep them alive for ever."""
+    calls = []
+
+    def view():
+        calls.append(1)
+        return (mesh.tets[:2],)
+
+    for _ in range(2):
+        connectivity_cached(mesh.tets, "a view of the key", view)
+    assert calls == [1, 1]
+
+
 def test_an_entry_goes_with_its_connectivity(mesh):
     tets = mesh.tets.copy()
     tets.setflags(write=False)

@@ -332,18 +332,25 @@ def test_a_locator_with_moved_nodes_is_the_one_built_for_the_moved_mesh(phantom,
 
 
 def test_a_meshs_shared_locator_is_built_once_and_never_moved(phantom):
-    """shared_locator: one locator per mesh (its arrays are read-only), the answers of a fresh
-    one; writable arrays get a new locator each time; the shared one refuses to move nodes."""
+    """shared_locator: one locator per mesh object, with the answers of a fresh one; it goes
+    with its mesh; it refuses to move nodes (every simulation on the mesh shares it)."""
+    import gc
+    import weakref
+
+    from needleplan.mesh import TetMesh
     from needleplan.mesh.locate import shared_locator
 
-    a = shared_locator(phantom.nodes, phantom.tets)
-    assert shared_locator(phantom.nodes, phantom.tets) is a
-    nodes = phantom.nodes.copy()  # writable: its values may change
-    assert shared_locator(nodes, phantom.tets) is not shared_locator(nodes, phantom.tets)
+    a = shared_locator(phantom)
+    assert shared_locator(phantom) is a
     _, _, points = _known_points(phantom, 50, seed=3)
     fresh = PointLocator(phantom)
     for x, y in zip(a.locate_nearest(points), fresh.locate_nearest(points), strict=True):
         np.testing.assert_array_equal(x, y)
     with pytest.raises(RuntimeError, match="cannot move"):
         a.move_nodes([0], phantom.nodes[:1] + 0.1)
-    shared_locator(nodes, phantom.tets).move_nodes([0], nodes[:1] + 0.1)  # its own: it may
+    other = TetMesh(phantom.nodes, phantom.tets)
+    gone = weakref.ref(shared_locator(other))
+    assert gone() is not a
+    del other
+    gc.collect()
+    assert gone() is None  # the locator went with its mesh (it does not keep it alive)

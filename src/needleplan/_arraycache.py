@@ -1,8 +1,9 @@
 """Values computed once per set of read-only arrays (a mesh's), kept while the arrays live.
 
 Every simulation on a mesh builds the same things from its nodes and connectivity (the
-tangent's pattern, shape gradients, a point locator): tens of milliseconds of a sub-second
-insertion, paid again by every simulation of a plan, a sweep or a ``reproduce`` task. A
+tangent's pattern, the nodal-volume groups, the shape gradients): tens of milliseconds of a
+sub-second insertion, paid again by every simulation of a plan, a sweep or a ``reproduce``
+task. A
 :class:`~needleplan.mesh.tetmesh.TetMesh` holds read-only arrays that own their data, so the
 same array objects hold the same values for as long as they live; :func:`cached_on_arrays`
 keys a value on their identities and drops it when any of them is collected. Arrays that are
@@ -39,6 +40,14 @@ def read_only(value: Any) -> Any:
     return value
 
 
+def _arrays_in(value: Any) -> list[np.ndarray]:
+    if isinstance(value, np.ndarray):
+        return [value]
+    if isinstance(value, tuple):
+        return [a for item in value for a in _arrays_in(item)]
+    return []
+
+
 def cached_on_arrays(
     arrays: Sequence[np.ndarray],
     key: Hashable,
@@ -47,9 +56,9 @@ def cached_on_arrays(
 ) -> T:
     """``compute()``, a pure function of ``arrays`` and ``key``, once per live set of arrays.
 
-    Computed every time unless every array is :func:`cacheable`. ``freeze``: the value's arrays
-    are made read-only (values that are objects, such as a locator, are the caller's to keep
-    unchanged).
+    Computed every time unless every array is :func:`cacheable`. The value's arrays are made
+    read-only (``freeze``). The value must not refer to ``arrays``: the cache would keep them
+    alive, and the value, forever (a value whose arrays share memory with them is not kept).
     """
     if not all(cacheable(a) for a in arrays):
         return compute()
@@ -58,6 +67,8 @@ def cached_on_arrays(
     if hit is not None and all(r() is a for r, a in zip(hit[0], arrays, strict=True)):
         return hit[1]  # type: ignore[no-any-return]
     value = compute()
+    if any(np.may_share_memory(v, a) for v in _arrays_in(value) for a in arrays):
+        return value
     if freeze:
         read_only(value)
 

@@ -110,7 +110,7 @@ class EmbeddedInsertion(RunState):
         self.spacing = settings.station_spacing_mm
         self.k_station = settings.contact_stiffness_N_per_mm2 * self.spacing
         # the mesh's own locator (shared by every simulation on it: X is never moved here)
-        self.reference_locator = shared_locator(tissue.mesh.nodes, self.tets)
+        self.reference_locator = shared_locator(tissue.mesh)
         # stations
         self.W = sp.csr_matrix((0, self.n))  # axial weights (ball of the contact radius)
         self.Wn = self.W  # normal weights (ball of the normal radius; W itself if the same)

@@ -29,7 +29,7 @@ from needleplan.fem.linsolve import PatternMemory
 from needleplan.fem.materials import Material
 from needleplan.fem.newton import NewtonOptions, solve_equilibrium
 from needleplan.fem.nodal_volume import ELEMENTS, make_assembler
-from needleplan.mesh.locate import PointLocator
+from needleplan.mesh.locate import PointLocator, shared_locator
 from needleplan.mesh.tetmesh import TetMesh
 from needleplan.needle.adapt import incident_elements, relocate_to_point
 from needleplan.needle.friction import NodeState, StickSlipLaw, friction_lengths, next_states
@@ -286,7 +286,7 @@ class RunState:
         self.v = pose.direction
         self.supports = tissue.support_constraints()
         self.targets = MaterialPoints(targets)
-        self.targets.locate(mesh.nodes, self.tets)
+        self.targets.locate(mesh.nodes, self.tets, shared_locator(mesh))
         self.punctured = False
         self.puncture_depth: float | None = None
         self.factorization: Any = None  # reduced tangent factorization, reused between solves

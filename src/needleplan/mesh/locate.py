@@ -5,13 +5,13 @@ Units: coordinates in mm; barycentric coordinates are dimensionless and sum to 1
 
 from __future__ import annotations
 
+import weakref
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from needleplan._arraycache import cacheable, cached_on_arrays
 from needleplan._lazy import numba_kernel
 from needleplan.errors import InputError, PointOutsideMeshError
 from needleplan.mesh.tetmesh import _format_indices, face_keys
@@ -71,24 +71,24 @@ def face_neighbours(tets: NDArray[np.int64]) -> NDArray[np.int64]:
     return out.reshape(m, 4)
 
 
-def shared_locator(nodes: NDArray[np.float64], tets: NDArray[np.int64]) -> PointLocator:
-    """The (eager) :class:`PointLocator` of a mesh's own arrays, built once while they live.
+_SHARED: weakref.WeakKeyDictionary[Any, PointLocator] = weakref.WeakKeyDictionary()
+
+
+def shared_locator(mesh: Any) -> PointLocator:
+    """The (eager) :class:`PointLocator` of a :class:`~needleplan.mesh.TetMesh`, built once.
 
     Every simulation on a mesh locates its targets, its needle's path and its stations in the
-    reference mesh; a mesh's nodes and tets are read-only, so one locator serves them all
-    (:func:`needleplan._arraycache.cached_on_arrays`; its lazily built parts, such as the face
-    neighbours, are computed once too). Its nodes cannot move
-    (:meth:`PointLocator.move_nodes` raises). Writable arrays, or views, get a new locator.
+    reference mesh; a mesh's nodes and tets are read-only copies, so one locator serves them
+    all (its lazily built parts, such as the face neighbours, are computed once too). It is
+    kept beside the mesh object (the locator refers to the mesh's arrays, not to the mesh, so
+    both go together). Its nodes cannot move (:meth:`PointLocator.move_nodes` raises).
     """
-    if not (cacheable(nodes) and cacheable(tets)):
-        return PointLocator(nodes, tets)
-
-    def build() -> PointLocator:
-        loc = PointLocator(nodes, tets)
+    loc = _SHARED.get(mesh)
+    if loc is None:
+        loc = PointLocator(mesh.nodes, mesh.tets)
         loc._shared = True
-        return loc
-
-    return cached_on_arrays((nodes, tets), "PointLocator", build, freeze=False)
+        _SHARED[mesh] = loc
+    return loc
 
 
 def barycentric_coordinates(

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from needleplan.errors import InsertionError, NeedlePathError
-from needleplan.mesh.locate import PointLocator, PointOutsideMeshError, shared_locator
+from needleplan.mesh.locate import PointLocator, PointOutsideMeshError
 
 Array = NDArray[np.float64]
 
@@ -37,14 +37,21 @@ class MaterialPoints:
     def __len__(self) -> int:
         return int(self.reference.shape[0])
 
-    def locate(self, reference_nodes: Array, tets: NDArray[np.int64]) -> None:
-        """Find host elements and barycentric coordinates in the reference mesh."""
+    def locate(
+        self,
+        reference_nodes: Array,
+        tets: NDArray[np.int64],
+        locator: PointLocator | None = None,
+    ) -> None:
+        """Find host elements and barycentric coordinates in the reference mesh.
+
+        ``locator``: one of this reference mesh (default: built here).
+        """
         if len(self) == 0:
             return
+        loc = PointLocator(reference_nodes, tets) if locator is None else locator
         try:
-            self.elements, self.bary = shared_locator(reference_nodes, tets).locate(
-                self.reference, strict=True, tol=1e-9
-            )
+            self.elements, self.bary = loc.locate(self.reference, strict=True, tol=1e-9)
         except PointOutsideMeshError as exc:
             bad = [int(i) + 1 for i in exc.indices]  # numbered from 1, as in the outputs
             shown = ", ".join(map(str, bad[:5])) + (

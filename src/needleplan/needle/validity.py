@@ -100,7 +100,7 @@ def check_targets_inside(mesh: TetMesh, targets: ArrayLike) -> None:
     p = np.asarray(targets, dtype=np.float64).reshape(-1, 3)
     if p.shape[0] == 0:
         return
-    _, _, inside = shared_locator(mesh.nodes, mesh.tets).locate_nearest(p, tol=1e-9)
+    _, _, inside = shared_locator(mesh).locate_nearest(p, tol=1e-9)
     bad = np.flatnonzero(~inside)
     if bad.size:
         shown = "; ".join(f"target {i + 1} at {_pt(p[i])} mm" for i in bad[:_SHOWN])
@@ -150,7 +150,7 @@ def check_needle_path(
     if not at.any():
         bnodes = mesh.boundary_nodes()
         dist = float(np.linalg.norm(mesh.nodes[bnodes] - p, axis=1).min())
-        _, _, inside = shared_locator(mesh.nodes, mesh.tets).locate_nearest(p[None], tol=1e-9)
+        _, _, inside = shared_locator(mesh).locate_nearest(p[None], tol=1e-9)
         where = "inside the tissue" if inside[0] else "outside the tissue"
         raise NeedlePathError(
             f"the insertion point {_pt(p)} mm is not on the tissue surface: it lies {where}, "
@@ -178,7 +178,7 @@ def check_needle_path(
     # between triangles through an edge, and non-manifold surfaces).
     k = max(2, int(np.ceil(depth / (0.25 * h))) + 1)
     s = np.linspace(min(0.5 * h, depth), depth, min(k, 20_000))
-    locator = shared_locator(mesh.nodes, mesh.tets)
+    locator = shared_locator(mesh)
     _, _, inside = locator.locate_nearest(p + s[:, None] * v, tol=1e-9)
     if not inside.all():
         exit_depth = min(exit_depth, float(s[int(np.argmin(inside))]))
