@@ -98,3 +98,16 @@ def test_restricted_rows_are_scipys_row_selection():
         assert got.shape == want.shape == (rows.size, n)
         for name in ("data", "indices", "indptr"):
             np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+
+
+@pytest.mark.parametrize("fmt", ["csr", "csc"])
+def test_matrices_from_arrays_pickle_and_copy_as_scipys(fmt):
+    import copy
+    import pickle
+
+    ref, dense = _random(fmt, (9, 13), 7)
+    build = csr_from_arrays if fmt == "csr" else csc_from_arrays
+    got = build(ref.data, ref.indices, ref.indptr, ref.shape)
+    for twin in (pickle.loads(pickle.dumps(got)), copy.deepcopy(got), got.copy()):
+        assert type(twin) is type(ref) and twin.shape == ref.shape
+        np.testing.assert_array_equal(twin.toarray(), dense)
