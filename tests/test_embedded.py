@@ -160,6 +160,32 @@ def test_compiled_weight_rows_are_the_numpy_weights_to_the_bit(problem, monkeypa
         assert W.has_canonical_format and W.shape == V.shape
 
 
+def test_compiled_spring_columns_are_the_numpy_ones_to_the_bit(problem, monkeypatch):
+    """A station's spring columns (its weights times the axial and the normal vectors) built
+    in one compiled pass: the numpy path's CSC arrays exactly, stations appended in turn."""
+    pytest.importorskip("numba")
+    import needleplan.embedded as em
+
+    mesh = problem.tissue.mesh
+    pose = problem.pose
+    loc = PointLocator(mesh.nodes, mesh.tets)
+    centres = pose.insertion_point + np.array([[4.0], [9.0], [15.0]]) * pose.direction
+    built = []
+    for kernel in (em.numba_kernel, lambda *a: None):
+        monkeypatch.setattr(em, "numba_kernel", kernel)
+        settings = embedded(normal_contact_radius_mm=0.7)
+        run = em.EmbeddedInsertion(problem.tissue, pose, problem.law, problem.targets, settings)
+        for c in centres:  # one station at a time, as the needle steps
+            W, Wn = mollified_weights_for_radii(loc, c[None], (5.0, 0.7), mesh.n_nodes)
+            run._add_spring_columns(W, Wn)
+        built.append(run.spring_columns)
+    a, b = built
+    assert a.shape == b.shape == (3 * mesh.n_nodes, 9) and a.nnz > 0
+    for name in ("data", "indices", "indptr"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and np.array_equal(x, y)
+
+
 def test_pairwise_sum_is_numpys_summation_order():
     """numpy sums a run of n terms pairwise (blocks of eight sums up to 128 terms, halves
     above); the compiled copy of that order gives np.sum's and np.add.reduceat's bits."""

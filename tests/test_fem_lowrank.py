@@ -122,7 +122,14 @@ def test_a_corrected_factor_solves_the_changed_matrix_exactly():
     np.testing.assert_allclose(sparse(b), corrected(b), rtol=1e-12, atol=1e-14)
 
 
-def test_selected_columns_are_scipys_column_slices_side_by_side():
+@pytest.mark.parametrize("compiled", [True, False], ids=["numba", "numpy"])
+def test_selected_columns_are_scipys_column_slices_side_by_side(compiled, monkeypatch):
+    import needleplan.fem.lowrank as lowrank
+
+    if compiled:
+        pytest.importorskip("numba")
+    else:
+        monkeypatch.setattr(lowrank, "numba_kernel", lambda *a: None)
     rng = np.random.default_rng(4)
     A = sp.random(50, 30, density=0.1, format="csc", random_state=1)
     B = sp.random(50, 12, density=0.3, format="csc", random_state=2)

@@ -24,7 +24,8 @@ import numpy as np
 import scipy.sparse as sp
 from needleplan.fem import NeoHookean, pinned
 from needleplan.fem import _numba_anderson, _numba_elements, _numba_frames, _numba_pinned
-from needleplan.fem import _numba_mollifier
+from needleplan.fem import _numba_compressed, _numba_mollifier
+from needleplan.fem.lowrank import select_columns
 from needleplan.fem.constraints import NodalConstraints
 from needleplan.fem.acceleration import AndersonMixing
 from needleplan.fem.mollifier import mollified_weights
@@ -42,6 +43,11 @@ centroids = mesh.nodes[mesh.tets].mean(axis=1)
 locator.locate_from(centroids[:5], np.arange(5)[::-1].copy())  # walks
 locator.locate_displaced(np.zeros_like(mesh.nodes), centroids[:3], seeds=np.arange(3))
 mollified_weights(locator, centroids[:2], 5.0, mesh.n_nodes)  # the weight rows
+select_columns((sp.csc_matrix(np.eye(4)), np.array([2, 0])))  # the gathered columns
+W = sp.csr_matrix(np.eye(2, 5))
+_numba_compressed.outer_columns(
+    W.indptr, W.indices, W.data, W.indptr, W.indices, W.data, np.array([0, 1]), np.eye(3)[:2]
+)
 L = sp.identity(4, format="csr") * 2.0
 upper = pinned.upper_pattern(L)
 keep = np.arange(4, dtype=np.int64)
@@ -61,6 +67,8 @@ kernels = {
     "anderson_step": _numba_anderson.anderson_step,
     "rotate_nodes": _numba_frames.rotate_nodes,
     "weight_rows": _numba_mollifier.weight_rows,
+    "gather_columns": _numba_compressed.gather_columns,
+    "outer_columns": _numba_compressed.outer_columns,
 }
 print(json.dumps({
     name: [sum(k.stats.cache_hits.values()), sum(k.stats.cache_misses.values())]

@@ -38,6 +38,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
+from needleplan._lazy import numba_kernel
 from needleplan.fem.augmented import AugmentedAssembler
 from needleplan.fem.compressed import csc_from_arrays, index_dtype, transposed
 from needleplan.fem.lowrank import LowRankTerms, select_columns
@@ -83,6 +84,15 @@ def contact_lengths(axial: Array, tip: float) -> Array:
     out = np.empty_like(s)
     out[order] = hi - lo
     return out
+
+
+def _canonical(weights: sp.spmatrix) -> sp.csr_matrix:
+    """``weights`` as CSR with each row's columns ascending and unique."""
+    w = weights if weights.format == "csr" else sp.csr_matrix(weights)
+    if not w.has_canonical_format:
+        w = w.copy()
+        w.sum_duplicates()
+    return w
 
 
 class EmbeddedInsertion(RunState):
@@ -241,33 +251,34 @@ class EmbeddedInsertion(RunState):
         (1.0 against 0.5 ms per call, measured): the weights have no duplicates to sum.
         """
         k = W_new.shape[0]
-        rows, cols, vals = [], [], []
-        for q, (weights, vector) in enumerate(
-            ((W_new, self.v), (Wn_new, self.normal_basis[:, 0]), (Wn_new, self.normal_basis[:, 1]))
-        ):
-            w = weights if weights.format == "csr" else sp.csr_matrix(weights)
-            if not w.has_canonical_format:  # ascending nodes in each station's row
-                w = w.copy()
-                w.sum_duplicates()
-            station = np.repeat(np.arange(k), np.diff(w.indptr))
-            value = w.data[:, None] * vector[None, :]  # (nnz, 3): w_a times the vector
-            keep = value != 0.0
-            rows.append((3 * w.indices[:, None].astype(np.int64) + np.arange(3))[keep])
-            cols.append(np.broadcast_to((3 * station + q)[:, None], keep.shape)[keep])
-            vals.append(value[keep])
-        col = np.concatenate(cols)
-        order = np.argsort(col, kind="stable")  # by column, each column's rows ascending
+        W, Wn = (_canonical(W_new), _canonical(Wn_new))  # ascending nodes in each row
+        vectors = np.stack([self.v, self.normal_basis[:, 0], self.normal_basis[:, 1]])
+        kernel = numba_kernel("needleplan.fem._numba_compressed", "outer_columns")
+        if kernel is not None:  # the same arrays in one compiled pass
+            counts, new_rows, new_vals = kernel(
+                W.indptr, W.indices, W.data, Wn.indptr, Wn.indices, Wn.data,
+                np.array([0, 1, 1]), vectors,
+            )
+        else:
+            rows, cols, vals = [], [], []
+            for q, (w, vector) in enumerate(((W, vectors[0]), (Wn, vectors[1]), (Wn, vectors[2]))):
+                station = np.repeat(np.arange(k), np.diff(w.indptr))
+                value = w.data[:, None] * vector[None, :]  # (nnz, 3): w_a times the vector
+                keep = value != 0.0
+                rows.append((3 * w.indices[:, None].astype(np.int64) + np.arange(3))[keep])
+                cols.append(np.broadcast_to((3 * station + q)[:, None], keep.shape)[keep])
+                vals.append(value[keep])
+            col = np.concatenate(cols)
+            order = np.argsort(col, kind="stable")  # by column, each column's rows ascending
+            counts = np.bincount(col, minlength=3 * k)
+            new_rows, new_vals = np.concatenate(rows)[order], np.concatenate(vals)[order]
         old = self.spring_columns
-        counts = np.bincount(col, minlength=3 * k)
         indptr = np.concatenate([old.indptr, old.nnz + np.cumsum(counts)])
-        indices = np.concatenate([old.indices, np.concatenate(rows)[order]])
+        indices = np.concatenate([old.indices, new_rows])
         shape = (3 * self.n, old.shape[1] + 3 * k)
         dtype = index_dtype(*shape, indices.size)
         self.spring_columns = csc_from_arrays(
-            np.concatenate([old.data, np.concatenate(vals)[order]]),
-            indices.astype(dtype),
-            indptr.astype(dtype),
-            shape,
+            np.concatenate([old.data, new_vals]), indices.astype(dtype), indptr.astype(dtype), shape
         )
         reference = np.column_stack(
             [(W_new @ self.X) @ self.v, (Wn_new @ self.X) @ self.normal_basis]

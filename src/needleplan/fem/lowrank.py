@@ -23,6 +23,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from needleplan._lazy import numba_kernel
 from needleplan.fem.compressed import csc_from_arrays, index_dtype, transposed
 
 Array = NDArray[np.float64]
@@ -43,12 +44,19 @@ def select_columns(*parts: tuple[sp.csc_matrix, NDArray[np.int64]]) -> sp.csc_ma
         raise ValueError("select_columns needs at least one (matrix, columns) pair")
     n_rows = parts[0][0].shape[0]
     data, indices, counts = [], [], []
+    kernel = numba_kernel("needleplan.fem._numba_compressed", "gather_columns")
     for A, idx in parts:
         if A.shape[0] != n_rows:
             raise ValueError("select_columns: all matrices need the same number of rows")
         if A.format != "csc":
             A = sp.csc_matrix(A)
         idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+        if kernel is not None:  # the same arrays in one compiled pass
+            length, ind, dat = kernel(A.indptr, A.indices, A.data, idx)
+            data.append(dat)
+            indices.append(ind)
+            counts.append(length)
+            continue
         start = A.indptr[idx].astype(np.int64)
         length = A.indptr[idx + 1].astype(np.int64) - start
         first = np.cumsum(length) - length  # where each column starts in the output
