@@ -16,6 +16,7 @@ integer dtype (int32 while it holds the sizes, as scipy picks).
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -75,6 +76,15 @@ def _builder(cls: type):
     return _direct if same else _checked
 
 
+def _from_arrays(
+    cls: type, data: Array, indices: Index, indptr: Index, shape: tuple[int, int], canonical: bool
+) -> Any:
+    out = _builder(cls)(cls, data, indices, indptr, shape)
+    if canonical:
+        out.has_canonical_format = True
+    return out
+
+
 def csr_from_arrays(
     data: Array, indices: Index, indptr: Index, shape: tuple[int, int], canonical: bool = False
 ) -> sp.csr_matrix:
@@ -82,10 +92,7 @@ def csr_from_arrays(
 
     ``canonical``: the caller vouches that each row's indices are sorted and unique.
     """
-    out = _builder(sp.csr_matrix)(sp.csr_matrix, data, indices, indptr, shape)
-    if canonical:
-        out.has_canonical_format = True
-    return out
+    return _from_arrays(sp.csr_matrix, data, indices, indptr, shape, canonical)
 
 
 def csc_from_arrays(
@@ -95,10 +102,7 @@ def csc_from_arrays(
 
     ``canonical``: the caller vouches that each column's indices are sorted and unique.
     """
-    out = _builder(sp.csc_matrix)(sp.csc_matrix, data, indices, indptr, shape)
-    if canonical:
-        out.has_canonical_format = True
-    return out
+    return _from_arrays(sp.csc_matrix, data, indices, indptr, shape, canonical)
 
 
 def transposed(A: sp.csr_matrix | sp.csc_matrix) -> sp.csc_matrix | sp.csr_matrix:

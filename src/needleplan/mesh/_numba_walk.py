@@ -8,6 +8,36 @@ from __future__ import annotations
 import numba
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def walk_point(inv, origin, neighbours, x0, x1, x2, e, tol, max_steps):
+    """One visibility walk from element ``e`` to the point (x0, x1, x2).
+
+    Returns (found, element, l0, l1, l2, l3): the element it ended in and the point's
+    barycentrics there (found), or where it stopped (left the mesh: element -1, or out of
+    steps).
+    """
+    l0 = l1 = l2 = l3 = 0.0
+    for _ in range(max_steps):
+        if e < 0:
+            break
+        d0, d1, d2 = x0 - origin[e, 0], x1 - origin[e, 1], x2 - origin[e, 2]
+        l1 = inv[e, 0, 0] * d0 + inv[e, 0, 1] * d1 + inv[e, 0, 2] * d2
+        l2 = inv[e, 1, 0] * d0 + inv[e, 1, 1] * d1 + inv[e, 1, 2] * d2
+        l3 = inv[e, 2, 0] * d0 + inv[e, 2, 1] * d1 + inv[e, 2, 2] * d2
+        l0 = 1.0 - (l1 + l2 + l3)
+        worst, lowest = 0, l0
+        if l1 < lowest:
+            worst, lowest = 1, l1
+        if l2 < lowest:
+            worst, lowest = 2, l2
+        if l3 < lowest:
+            worst, lowest = 3, l3
+        if lowest >= -tol:
+            return True, e, l0, l1, l2, l3
+        e = neighbours[e, worst]
+    return False, e, l0, l1, l2, l3
+
+
 @numba.njit(cache=True, nogil=True)
 def walk(inv, origin, neighbours, points, seeds, tol, max_steps, elements, bary, done):
     for k in range(points.shape[0]):
@@ -15,27 +45,13 @@ def walk(inv, origin, neighbours, points, seeds, tol, max_steps, elements, bary,
         x0, x1, x2 = points[k, 0], points[k, 1], points[k, 2]
         if e < 0 or not (abs(x0) < 1e150 and abs(x1) < 1e150 and abs(x2) < 1e150):
             continue
-        for _ in range(max_steps):
-            d0, d1, d2 = x0 - origin[e, 0], x1 - origin[e, 1], x2 - origin[e, 2]
-            l1 = inv[e, 0, 0] * d0 + inv[e, 0, 1] * d1 + inv[e, 0, 2] * d2
-            l2 = inv[e, 1, 0] * d0 + inv[e, 1, 1] * d1 + inv[e, 1, 2] * d2
-            l3 = inv[e, 2, 0] * d0 + inv[e, 2, 1] * d1 + inv[e, 2, 2] * d2
-            l0 = 1.0 - (l1 + l2 + l3)
-            worst, lowest = 0, l0
-            if l1 < lowest:
-                worst, lowest = 1, l1
-            if l2 < lowest:
-                worst, lowest = 2, l2
-            if l3 < lowest:
-                worst, lowest = 3, l3
-            if lowest >= -tol:
-                elements[k] = e
-                bary[k, 0], bary[k, 1], bary[k, 2], bary[k, 3] = l0, l1, l2, l3
-                done[k] = True
-                break
-            e = neighbours[e, worst]
-            if e < 0:
-                break
+        found, e, l0, l1, l2, l3 = walk_point(
+            inv, origin, neighbours, x0, x1, x2, e, tol, max_steps
+        )
+        if found:
+            elements[k] = e
+            bary[k, 0], bary[k, 1], bary[k, 2], bary[k, 3] = l0, l1, l2, l3
+            done[k] = True
 
 
 @numba.njit(cache=True, nogil=True)
@@ -59,27 +75,9 @@ def locate_displaced(
         e = seeds[k]
         for _ in range(iterations):
             # the walk to the guess in the reference mesh
-            found = False
-            l0 = l1 = l2 = l3 = 0.0
-            for _s in range(max_steps):
-                if e < 0:
-                    break
-                d0, d1, d2 = g0 - origin[e, 0], g1 - origin[e, 1], g2 - origin[e, 2]
-                l1 = inv[e, 0, 0] * d0 + inv[e, 0, 1] * d1 + inv[e, 0, 2] * d2
-                l2 = inv[e, 1, 0] * d0 + inv[e, 1, 1] * d1 + inv[e, 1, 2] * d2
-                l3 = inv[e, 2, 0] * d0 + inv[e, 2, 1] * d1 + inv[e, 2, 2] * d2
-                l0 = 1.0 - (l1 + l2 + l3)
-                worst, lowest = 0, l0
-                if l1 < lowest:
-                    worst, lowest = 1, l1
-                if l2 < lowest:
-                    worst, lowest = 2, l2
-                if l3 < lowest:
-                    worst, lowest = 3, l3
-                if lowest >= -tol:
-                    found = True
-                    break
-                e = neighbours[e, worst]
+            found, e, l0, l1, l2, l3 = walk_point(
+                inv, origin, neighbours, g0, g1, g2, e, tol, max_steps
+            )
             if not found:
                 break  # the caller searches
             # the element as displaced: its edge matrix and the point's barycentrics in it
