@@ -48,17 +48,13 @@ def _arrays_in(value: Any) -> list[np.ndarray]:
     return []
 
 
-def cached_on_arrays(
-    arrays: Sequence[np.ndarray],
-    key: Hashable,
-    compute: Callable[[], T],
-    freeze: bool = True,
-) -> T:
+def cached_on_arrays(arrays: Sequence[np.ndarray], key: Hashable, compute: Callable[[], T]) -> T:
     """``compute()``, a pure function of ``arrays`` and ``key``, once per live set of arrays.
 
-    Computed every time unless every array is :func:`cacheable`. The value's arrays are made
-    read-only (``freeze``). The value must not refer to ``arrays``: the cache would keep them
-    alive, and the value, forever (a value whose arrays share memory with them is not kept).
+    Computed every time unless every array is :func:`cacheable`. The value's arrays (in nested
+    tuples) are made read-only. The value must not refer to ``arrays``: the cache would keep
+    them alive, and the value, forever (a value whose arrays share memory with them is not
+    kept).
     """
     if not all(cacheable(a) for a in arrays):
         return compute()
@@ -69,8 +65,7 @@ def cached_on_arrays(
     value = compute()
     if any(np.may_share_memory(v, a) for v in _arrays_in(value) for a in arrays):
         return value
-    if freeze:
-        read_only(value)
+    read_only(value)
 
     def forget(_: weakref.ref, k: tuple[Any, ...] = k, values: dict = _VALUES) -> None:
         values.pop(k, None)  # (bound here: at interpreter exit the module's names are gone)

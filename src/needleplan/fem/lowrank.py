@@ -142,15 +142,15 @@ class CorrectedSolve:
     """Solves with ``K0 + U S U^T`` through a solve with ``K0`` (Woodbury).
 
     ``base`` solves ``K0`` on the free unknowns; ``columns`` (f, r) are the changed terms
-    restricted to them (dense, or a scipy sparse matrix: a spring's column is nonzero on a few
-    dozen dofs, and the capacitance matrix then costs O(nnz r) instead of O(f r^2)),
+    restricted to them (kept as a CSC matrix, whatever is given: a spring's column is nonzero
+    on a few dozen dofs, so the capacitance matrix costs O(nnz r) instead of O(f r^2)),
     ``weights`` (r,) their weights and ``keys`` their names, under which ``cache`` keeps
     ``K0^-1 c`` (shared by the corrections of one factor). Built only when the capacitance
     matrix ``S^-1 + U^T K0^-1 U`` is well conditioned (``ok``).
     """
 
     base: Callable[[Array], Array]
-    columns: Array | sp.spmatrix
+    columns: sp.csc_matrix
     weights: Array
     keys: NDArray[np.int64]
     cache: dict[int, Array] = field(default_factory=dict)
@@ -159,22 +159,18 @@ class CorrectedSolve:
     def __post_init__(self) -> None:
         keys = self.keys.tolist()
         missing = [j for j, k in enumerate(keys) if k not in self.cache]
-        sparse = sp.issparse(self.columns)
-        if sparse and self.columns.format != "csc":
+        if not (sp.issparse(self.columns) and self.columns.format == "csc"):
             self.columns = sp.csc_matrix(self.columns)
         if missing:
-            if sparse:
-                rhs = select_columns((self.columns, np.asarray(missing))).toarray()
-            else:
-                rhs = self.columns[:, missing]
+            rhs = select_columns((self.columns, np.asarray(missing))).toarray()
             Z_new = np.asarray(self.base(rhs)).reshape(-1, len(missing))
             for i, j in enumerate(missing):
                 self.cache[int(keys[j])] = Z_new[:, i]
         self.Z = np.empty((self.columns.shape[0], len(keys)))
         for j, k in enumerate(keys):
             self.Z[:, j] = self.cache[k]
-        UtZ = transposed(self.columns) @ self.Z if sparse else self.columns.T @ self.Z
-        C = np.diag(1.0 / self.weights) + np.asarray(UtZ)
+        self._Ut = transposed(self.columns)
+        C = np.diag(1.0 / self.weights) + np.asarray(self._Ut @ self.Z)
         C = 0.5 * (C + C.T)
         self.ok = bool(np.all(np.isfinite(C)))
         self.C_inv = np.zeros_like(C)
@@ -185,7 +181,6 @@ class CorrectedSolve:
             if self.ok:
                 self.C_inv = (V / lam) @ V.T
         self.single = bool(getattr(self.base, "single", False))
-        self._Ut = transposed(self.columns) if sparse else self.columns.T
 
     def __call__(self, b: Array) -> Array:
         """``(K0 + U S U^T)^-1 b`` for b (f,) or (f, k)."""

@@ -380,6 +380,18 @@ class PointLocator:
             k = min(2 * k, m)
         return elements, bary, inside
 
+    def _walk_seeds(self, seeds: ArrayLike, n_points: int) -> NDArray[np.int64]:
+        """Seeds (p,) checked for walks, with every element's inverse ready for them."""
+        el = np.asarray(seeds, dtype=np.int64).reshape(-1)
+        if el.shape[0] != n_points:
+            raise InputError(f"seeds must have shape ({n_points},), got {el.shape}")
+        if el.size and int(el.max()) >= self.n_elements:
+            raise InputError(f"seeds must be element indices below {self.n_elements}")
+        if not self._all_inverses:  # a lazy locator: a walk may try any element
+            self._inverses(np.arange(self.n_elements))
+            self._all_inverses = True
+        return el
+
     def locate_from(
         self, points: ArrayLike, seeds: ArrayLike, tol: float = 1e-9, max_steps: int = 48
     ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.bool_]]:
@@ -411,14 +423,7 @@ class PointLocator:
         cycle) hand their points to :meth:`locate_nearest`, so the answers are its answers.
         """
         p = _as_points(points)
-        el = np.asarray(seeds, dtype=np.int64).reshape(-1).copy()
-        if el.shape[0] != p.shape[0]:
-            raise InputError(f"seeds must have shape ({p.shape[0]},), got {el.shape}")
-        if el.size and int(el.max()) >= self.n_elements:
-            raise InputError(f"seeds must be element indices below {self.n_elements}")
-        if not self._all_inverses:  # a lazy locator: a walk may try any element
-            self._inverses(np.arange(self.n_elements))
-            self._all_inverses = True
+        el = self._walk_seeds(seeds, p.shape[0]).copy()
         elements, bary, inside = walk_to_points(
             self._inv, self._origin, self._neighbours, p, el, tol, max_steps
         )
@@ -480,13 +485,7 @@ class PointLocator:
         if kernel is not None and seeds is not None and todo.size:
             # the same iterations compiled, for the points whose walks stay in the mesh; the
             # others below, as without it (barycentrics equal to round-off)
-            if seeds.shape[0] != n_p:
-                raise InputError(f"seeds must have shape ({n_p},), got {seeds.shape}")
-            if int(seeds.max()) >= self.n_elements:
-                raise InputError(f"seeds must be element indices below {self.n_elements}")
-            if not self._all_inverses:
-                self._inverses(np.arange(self.n_elements))
-                self._all_inverses = True
+            seeds = self._walk_seeds(seeds, n_p)
             kernel(
                 self._inv, self._origin, self._neighbours, self.tets, self.nodes,
                 np.ascontiguousarray(u), np.ascontiguousarray(p), seeds, float(tol), 48,
