@@ -90,7 +90,9 @@ def main() -> None:
     parser.add_argument("--name", default="bench_reproduce", help="results file stem")
     parser.add_argument("--cases", default="defaults,same-work",
                         help="current runs: 'defaults' (every default task of today's "
-                             "command), 'same-work' (the baseline's tasks and model)")
+                             "command), 'same-work' (the baseline's tasks and model), "
+                             "'no-nelder-mead' (the default tasks without the Nelder-Mead "
+                             "comparison, --baseline-sets '')")
     args = parser.parse_args()
     info = machine()
     # the baseline's default was the paper's resolution; today's default is the band mesh, so
@@ -106,6 +108,10 @@ def main() -> None:
     if "defaults" in args.cases:
         cases.append(("current", "current, all its default tasks (mesh.preset=paper)", None,
                       current))
+    if "no-nelder-mead" in args.cases:
+        # the planning question: the default tasks without the 120 Nelder-Mead simulations
+        cases.append(("no-nelder-mead", "current, the default tasks without Nelder-Mead "
+                      "(--baseline-sets '')", None, [*current, "--baseline-sets", ""]))
     if "same-work" in args.cases:
         # the baseline's tasks (Nelder-Mead on 1, 5, 9; the paper's rule on 9 sets; linear) on
         # the baseline's model: the ratio of this row is the speed-up of the same work

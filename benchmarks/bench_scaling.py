@@ -25,6 +25,13 @@ from needleplan.fem import Assembler
 from needleplan.fem.linsolve import ScipySolver
 from needleplan.fem.pardiso import PardisoSolver, pardiso_available
 
+#: result-file row keys of the whole-insertion series, and their labels
+INSERTION_SERIES = {
+    "baseline": "baseline 8d6c8be",
+    "default-auto": "default model, [fast]",
+    "paper-auto": "the paper's model, [fast]",
+}
+
 
 def timed(fn, repeats: int) -> float:
     fn()  # warm-up (and the per-pattern analysis where a solver caches one)
@@ -82,16 +89,27 @@ def main() -> None:
                     series.setdefault("solve (back-substitution)", []).append(
                         (n, timed(lambda f=f, r=b: f(r), args.repeats)))
                     del f
-    insertions = []
+    # whole insertions: for each model and size, the newest result file's median (the files
+    # hold runs of many revisions; the table names the one each point comes from)
+    newest: dict[tuple[str, int], tuple[str, float, str]] = {}
     for path in sorted(RESULTS.glob("bench_insertion_*.json")):
-        rows = json.loads(path.read_text())["rows"]
-        for r in rows:
-            if "median_s" in r:
-                insertions.append((r["key"], path.stem, r["n_nodes"], r["median_s"]))
-    for key in ("baseline", "auto"):
-        pts = sorted({(3 * n, s) for k, _, n, s in insertions if k == key})
+        data = json.loads(path.read_text())
+        when = str(data.get("machine", {}).get("date_utc", ""))
+        rev = str(data.get("machine", {}).get("revision", "?"))
+        for r in data["rows"]:
+            key = r.get("key")
+            if key in INSERTION_SERIES and "median_s" in r and "+" not in rev:
+                k = (key, int(r["n_nodes"]))
+                if k not in newest or when > newest[k][0]:
+                    newest[k] = (when, float(r["median_s"]), rev)
+    sources: list[str] = []
+    for key, label in INSERTION_SERIES.items():
+        pts = sorted((3 * n, v[1]) for (k, n), v in newest.items() if k == key)
         if len(pts) >= 2:
-            series[f"whole insertion, {key} (3 x nodes dofs)"] = list(pts)
+            series[f"whole insertion, {label} (3 x nodes dofs)"] = pts
+            sources.append(label + ": " + ", ".join(
+                f"{n} nodes `{v[2]}` ({v[0]})" for (k, n), v in sorted(newest.items())
+                if k == key))
     fits = {name: fit([d for d, _ in pts], [s for _, s in pts]) for name, pts in series.items()}
     md = [
         "# Cost against mesh size",
@@ -110,6 +128,10 @@ def main() -> None:
         cells = [f"{by[d]:.3g}" if d in by else "" for d in all_dofs]
         p = fits[name]
         md.append(f"| {name} | " + " | ".join(cells) + f" | {'-' if p is None else f'{p:.2f}'} |")
+    if sources:
+        md += ["", "Whole insertions: the newest result file of each size "
+               "(`results/bench_insertion_*.json`, clean revisions only): " + "; ".join(sources)
+               + "."]
     md += ["", "![cost against dofs](bench_scaling.png)", ""]
     import matplotlib
 

@@ -70,10 +70,17 @@ def main() -> None:
 
 
 def _outside_share(sc, repeats: int) -> str:
-    """Wall time, Pardiso's time (factor, solve) and the share outside, median of the runs."""
-    from needleplan.fem import pardiso
+    """Wall time, Pardiso's time and the share outside factorizations and solves (median run).
 
-    spent = {"factor": 0.0, "solve": 0.0}
+    Also splits that run: factorizations (analysis, numeric phase, releases), one-column
+    solves, solves of several columns (the Woodbury corrections' new springs) with their
+    column count, and the compiled element kernels (their Python wrappers timed).
+    """
+    from needleplan.fem import compiled, pardiso
+
+    keys = ("factor", "solve", "columns", "kernels")
+    spent = dict.fromkeys(keys, 0.0)
+    count = {"factor": 0, "solve": 0, "columns": 0, "column_calls": 0}
     call = pardiso._Handle.call
 
     def timed(self, phase, matrix, b=None):
@@ -81,27 +88,66 @@ def _outside_share(sc, repeats: int) -> str:
         try:
             return call(self, phase, matrix, b)
         finally:
-            spent["solve" if phase == 33 else "factor"] += time.perf_counter() - t
+            dt = time.perf_counter() - t
+            if phase != 33:
+                spent["factor"] += dt
+                count["factor"] += phase == 22
+            elif b is not None and b.ndim == 2 and b.shape[1] > 1:
+                spent["columns"] += dt
+                count["columns"] += b.shape[1]
+                count["column_calls"] += 1
+            else:
+                spent["solve"] += dt
+                count["solve"] += 1
+
+    kernels = compiled.PressureKernels
+    wrapped = {n: getattr(kernels, n) for n in
+               ("element_terms", "theta", "averaged_pressure", "corner_rows")}
+
+    def timer(fn):
+        def run(*a, **k):
+            t = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                spent["kernels"] += time.perf_counter() - t
+        return run
 
     rows = []
     pardiso._Handle.call = timed
+    for n, fn in wrapped.items():
+        setattr(kernels, n, timer(fn))
     try:
         for _ in range(repeats):
-            spent.update(factor=0.0, solve=0.0)
+            spent.update(dict.fromkeys(keys, 0.0))
+            count.update(dict.fromkeys(count, 0))
             t0 = time.perf_counter()
             needleplan.simulate(sc)
             wall = time.perf_counter() - t0
-            rows.append((wall, spent["factor"], spent["solve"]))
+            rows.append((wall, dict(spent), dict(count)))
     finally:
         pardiso._Handle.call = call
-    rows.sort(key=lambda r: (r[0] - r[1] - r[2]) / r[0])
-    wall, fac, sol = rows[len(rows) // 2]
-    out = 1.0 - (fac + sol) / wall
-    each = ", ".join(f"{100 * (1 - (f + s) / w):.1f}" for w, f, s in rows)
+        for n, fn in wrapped.items():
+            setattr(kernels, n, fn)
+
+    def la(r):
+        return r[1]["factor"] + r[1]["solve"] + r[1]["columns"]
+
+    rows.sort(key=lambda r: (r[0] - la(r)) / r[0])
+    wall, sp, ct = rows[len(rows) // 2]
+    out = 1.0 - la(rows[len(rows) // 2]) / wall
+    each = ", ".join(f"{100 * (1 - la(r) / r[0]):.1f}" for r in rows)
+    rest = wall - la(rows[len(rows) // 2]) - sp["kernels"]
     return (
         f"without the profiler ({repeats} runs, Pardiso's calls timed): median share outside "
         f"factorizations and solves {100 * out:.1f} % (runs: {each} %); that run: {wall:.3f} s, "
-        f"factorizations {fac:.3f} s, solves {sol:.3f} s\n"
+        f"factorizations {sp['factor']:.3f} s, solves {sp['solve'] + sp['columns']:.3f} s\n"
+        f"that run by part: factorizations {sp['factor']:.3f} s ({ct['factor']} numeric), "
+        f"one-column solves {sp['solve']:.3f} s ({ct['solve']}), "
+        f"several-column solves {sp['columns']:.3f} s ({ct['column_calls']} calls, "
+        f"{ct['columns']} columns), element kernels {sp['kernels']:.3f} s, "
+        f"the rest (Python of the steps and Newton iterations) {rest:.3f} s "
+        f"({100 * rest / wall:.1f} %)\n"
     )
 
 
