@@ -48,7 +48,10 @@ def run_once(src: Path | None, workers: int, threads: int, extra: list[str]) -> 
     sims = sum(len(s["history"]) for s in data["sets"])
     tasks = task_times(data)
     busy = sum(t["wall_s"] for t in tasks)
-    return {"wall_s": wall, "peak_rss_mib": usage.ru_maxrss / 1024.0,
+    # the command's time outside run_reproduction: start-up, the report (figures), staging
+    in_run = data.get("wall_time_s")
+    return {"wall_s": wall, "peak_rss_mib": usage.ru_maxrss / 1024.0, "run_s": in_run,
+            "outside_run_s": None if in_run is None else wall - float(in_run),
             "last_errors_mm": [s["last_error_mm"] for s in data["sets"]],
             "linefit_simulations": sims, "tasks": tasks, "task_time_s": busy,
             # the workers' share of the run spent in tasks (1: no idle worker, no overhead)
@@ -168,6 +171,10 @@ def main() -> None:
                 f"- {r['label']}: {len(run['tasks'])} methods and sets, {n} simulations, "
                 f"{run['task_time_s']:.1f} s of task time on {args.workers} workers in "
                 f"{run['wall_s']:.1f} s (parallel efficiency {run['parallel_efficiency']:.2f})"
+                + ("" if run.get("run_s") is None else
+                   f"; `run_reproduction` (the cluster and the tasks) {run['run_s']:.1f} s, "
+                   f"the rest (imports, the report's figures, staging) "
+                   f"{run['outside_run_s']:.1f} s")
             )
     write_results(args.name, {"machine": info, "rows": rows}, md)
     print("\n".join(md))
