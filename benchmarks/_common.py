@@ -107,12 +107,17 @@ print(json.dumps({"runs": runs, "peak_rss_mib": hwm / 1024.0, "import_s": t_impo
 """
 
 
-def run_json_child(code: str, spec: dict[str, Any], src: Path | None = None) -> dict[str, Any]:
-    """Run ``python -c code json(spec)`` (``src`` first on the path, one thread) and return
-    the JSON object its stdout ends with; RuntimeError with its stderr's tail if it fails."""
+def run_json_child(
+    code: str, spec: dict[str, Any], src: Path | None = None, mkl_threads: int = 1
+) -> dict[str, Any]:
+    """Run ``python -c code json(spec)`` (``src`` first on the path, one thread, ``mkl_threads``
+    for MKL) and return the JSON object its stdout ends with; RuntimeError with its stderr's
+    tail if it fails."""
+    env = child_env(src)
+    env["MKL_NUM_THREADS"] = str(mkl_threads)
     proc = subprocess.run(
         [sys.executable, "-c", code, json.dumps(spec)],
-        env=child_env(src),
+        env=env,
         capture_output=True,
         text=True,
     )
