@@ -107,17 +107,12 @@ print(json.dumps({"runs": runs, "peak_rss_mib": hwm / 1024.0, "import_s": t_impo
 """
 
 
-def run_json_child(
-    code: str, spec: dict[str, Any], src: Path | None = None, mkl_threads: int = 1
-) -> dict[str, Any]:
-    """Run ``python -c code json(spec)`` (``src`` first on the path, one thread, ``mkl_threads``
-    for MKL) and return the JSON object its stdout ends with; RuntimeError with its stderr's
-    tail if it fails."""
-    env = child_env(src)
-    env["MKL_NUM_THREADS"] = str(mkl_threads)
+def run_json_child(code: str, spec: dict[str, Any], src: Path | None = None) -> dict[str, Any]:
+    """Run ``python -c code json(spec)`` (``src`` first on the path, one thread) and return
+    the JSON object its stdout ends with; RuntimeError with its stderr's tail if it fails."""
     proc = subprocess.run(
         [sys.executable, "-c", code, json.dumps(spec)],
-        env=env,
+        env=child_env(src),
         capture_output=True,
         text=True,
     )
@@ -151,13 +146,18 @@ def export_revision(rev: str = BASELINE_REV) -> Path:
     return out / "src"
 
 
-def child_env(src: Path | None, threads: int = 1) -> dict[str, str]:
-    """Environment of a measured subprocess: ``src`` first on the path, ``threads`` threads."""
+def child_env(
+    src: Path | None, threads: int = 1, mkl_threads: int | None = None
+) -> dict[str, str]:
+    """Environment of a measured subprocess: ``src`` first on the path, ``threads`` threads
+    (``mkl_threads`` for MKL, if given)."""
     env = dict(os.environ)
     if src is not None:
         env["PYTHONPATH"] = str(src) + os.pathsep + env.get("PYTHONPATH", "")
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         env[var] = str(threads)
+    if mkl_threads is not None:
+        env["MKL_NUM_THREADS"] = str(mkl_threads)
     return env
 
 
@@ -170,6 +170,7 @@ def run_insertions(
     timeout_s: float | None = None,
     threads: int = 1,
     report_steps: bool = False,
+    mkl_threads: int | None = None,
 ) -> dict[str, Any]:
     """Time ``repeats`` insertions of the default scenario with ``overrides`` in a subprocess.
 
@@ -189,7 +190,11 @@ def run_insertions(
     cmd = [sys.executable, "-c", _CHILD, json.dumps(spec)]
     t0 = time.perf_counter()
     proc = subprocess.Popen(
-        cmd, env=child_env(src, threads), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        cmd,
+        env=child_env(src, threads, mkl_threads),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     try:
         out, err = proc.communicate(timeout=timeout_s)

@@ -10,7 +10,9 @@ N threads, numpy's BLAS still one (a single large insertion: Pardiso uses MKL's 
 30 000 unknowns). Each row also gives the child's peak resident memory, the factorizations of
 its last insertion and how far its final targets are from the base revision's. ``--prime``
 first runs one untimed paper-resolution insertion per revision, so that numba's on-disk cache
-of an exported revision is filled before a long run that has no warm-up.
+of an exported revision is filled before a long run that has no warm-up. The insertions run
+in :func:`_common.run_insertions`'s child (``simulation.linear_solver='auto'``; a
+``mesh.preset`` the revision does not know is dropped).
 
 Usage: ``python benchmarks/bench_band_revisions.py [--base 5ed34b2] [--repeats 2] [--rounds 1]
 [--warmup 0] [--mkl-threads 1] [--name N] [--set ...]``. Writes ``results/<N>.json`` and
@@ -24,39 +26,9 @@ import statistics
 import sys
 
 import numpy as np
-from _common import ROOT, export_revision, log, machine, run_json_child, write_results
+from _common import ROOT, export_revision, log, machine, run_insertions, write_results
 
 BAND = ["mesh.band={half_width_mm=10,element_size_mm=5}", "mesh.axial_element_size_mm=6.5"]
-
-_CHILD = r"""
-import json, resource, sys, time
-from needleplan.api import simulate
-from needleplan.fem import newton
-from needleplan.scenario import load_scenario
-spec = json.loads(sys.argv[1])
-count = [0]
-if hasattr(newton, "factorize_free"):  # the factorizations Newton asks for
-    _factorize = newton.factorize_free
-    def _counted(*a, **k):
-        count[0] += 1
-        return _factorize(*a, **k)
-    newton.factorize_free = _counted
-sc = load_scenario(None, spec["overrides"])
-for _ in range(spec.get("warmup", 0)):
-    simulate(sc)
-walls = []
-for _ in range(spec["repeats"]):
-    count[0] = 0
-    t = time.perf_counter()
-    res, _ = simulate(sc)
-    walls.append(time.perf_counter() - t)
-print(json.dumps({"walls": walls, "error_mm": res.error_mm,
-                  "newton": sum(s.newton_iterations for s in res.steps),
-                  "factorizations": count[0] if hasattr(newton, "factorize_free") else None,
-                  "targets": res.targets_final.tolist(),
-                  "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
-"""
-
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -75,19 +47,22 @@ def main() -> None:
         rev: export_revision(rev) if rev != "HEAD" else ROOT / "src" for rev in (args.base, "HEAD")
     }
     rows = {rev: {"revision": rev, "walls": []} for rev in sources}
-    spec = {"overrides": overrides, "repeats": args.repeats, "warmup": args.warmup}
     if args.prime:
         for rev, src in sources.items():
             log(f"priming {rev}: one paper-resolution insertion")
-            run_json_child(_CHILD, {"overrides": ["mesh.preset=paper"], "repeats": 1}, src)
+            run_insertions(src, ["mesh.preset=paper"], "auto", 1)
     for k in range(max(1, args.rounds)):
         for rev, src in sources.items():
             log(f"round {k + 1}, {rev}: {src}")
-            out = run_json_child(_CHILD, spec, src, mkl_threads=args.mkl_threads)
-            rows[rev]["walls"] += out["walls"]
+            out = run_insertions(
+                src, overrides, "auto", args.repeats, args.warmup, mkl_threads=args.mkl_threads
+            )
+            last = out["runs"][-1]
+            rows[rev]["walls"] += [r["wall_s"] for r in out["runs"]]
             peak = max(rows[rev].get("peak_rss_mib", 0.0), out["peak_rss_mib"])
-            rows[rev].update(error_mm=out["error_mm"], newton=out["newton"], peak_rss_mib=peak,
-                             factorizations=out["factorizations"], targets=out["targets"])
+            rows[rev].update(error_mm=out["error_mm"], newton=last["newton_iterations"],
+                             peak_rss_mib=peak, factorizations=last["factorizations"],
+                             targets=out["targets_final"])
     base_targets = np.asarray(rows[args.base]["targets"])
     for r in rows.values():
         t = np.asarray(r["targets"])

@@ -134,10 +134,11 @@ def _outside_share(sc, repeats: int) -> str:
         return r[1]["factor"] + r[1]["solve"] + r[1]["columns"]
 
     rows.sort(key=lambda r: (r[0] - la(r)) / r[0])
-    wall, sp, ct = rows[len(rows) // 2]
-    out = 1.0 - la(rows[len(rows) // 2]) / wall
+    mid = rows[len(rows) // 2]
+    wall, sp, ct = mid
+    out = 1.0 - la(mid) / wall
     each = ", ".join(f"{100 * (1 - la(r) / r[0]):.1f}" for r in rows)
-    rest = wall - la(rows[len(rows) // 2]) - sp["kernels"]
+    rest = wall - la(mid) - sp["kernels"]
     return (
         f"without the profiler ({repeats} runs, Pardiso's calls timed): median share outside "
         f"factorizations and solves {100 * out:.1f} % (runs: {each} %); that run: {wall:.3f} s, "

@@ -251,7 +251,8 @@ class EmbeddedInsertion(RunState):
         (1.0 against 0.5 ms per call, measured): the weights have no duplicates to sum.
         """
         k = W_new.shape[0]
-        W, Wn = (_canonical(W_new), _canonical(Wn_new))  # ascending nodes in each row
+        W = _canonical(W_new)  # ascending nodes in each row
+        Wn = W if Wn_new is W_new else _canonical(Wn_new)
         vectors = np.stack([self.v, self.normal_basis[:, 0], self.normal_basis[:, 1]])
         kernel = numba_kernel("needleplan.fem._numba_compressed", "outer_columns")
         if kernel is not None:  # the same arrays in one compiled pass

@@ -178,8 +178,7 @@ def check_needle_path(
     # between triangles through an edge, and non-manifold surfaces).
     k = max(2, int(np.ceil(depth / (0.25 * h))) + 1)
     s = np.linspace(min(0.5 * h, depth), depth, min(k, 20_000))
-    locator = shared_locator(mesh)
-    _, _, inside = locator.locate_nearest(p + s[:, None] * v, tol=1e-9)
+    _, _, inside = shared_locator(mesh).locate_nearest(p + s[:, None] * v, tol=1e-9)
     if not inside.all():
         exit_depth = min(exit_depth, float(s[int(np.argmin(inside))]))
     if exit_depth <= depth * (1 + 1e-12):
